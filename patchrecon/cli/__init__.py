@@ -1,0 +1,59 @@
+"""Command-line interface. Each module of this package registers its commands on ``app``.
+
+``main()`` turns expected errors (PatchreconError, bad paths) into one red line and a non-zero exit;
+``--verbose`` (anywhere on the command line) shows tracebacks and third-party logs.
+"""
+
+from __future__ import annotations
+
+import importlib
+import pkgutil
+import sys
+
+from .app import app
+
+# Register commands: every module in this package except the plumbing.
+for _mod in sorted(m.name for m in pkgutil.iter_modules(__path__)):
+    if _mod != "app":
+        importlib.import_module(f"{__name__}.{_mod}")
+
+
+def main(argv: list[str] | None = None) -> int:
+    from ..errors import PatchreconError
+    from ..log import console, setup_logging
+
+    args = list(sys.argv[1:] if argv is None else argv)
+    verbose = any(a in ("--verbose", "-v") for a in args)
+    args = [a for a in args if a not in ("--verbose", "-v")]
+    setup_logging(verbose)
+    try:
+        app(args=args, prog_name="patchrecon", standalone_mode=False)
+    except PatchreconError as e:
+        if verbose:
+            console.print_exception()
+        console.print(f"[bold red]error:[/] {e}", highlight=False, markup=True, soft_wrap=True)
+        return 1
+    except KeyboardInterrupt:
+        console.print("[bold red]interrupted[/]: rerun the same command to continue where it stopped")
+        return 130
+    except Exception as e:  # click usage errors and unexpected failures
+        import click
+
+        if isinstance(e, click.exceptions.Exit):
+            return e.exit_code
+        if isinstance(e, click.ClickException):
+            e.show()
+            return e.exit_code
+        if isinstance(e, click.exceptions.Abort):
+            return 1
+        if verbose:
+            console.print_exception()
+        else:
+            console.print(f"[bold red]error:[/] {type(e).__name__}: {e} (rerun with --verbose for details)",
+                          highlight=False, soft_wrap=True)
+        return 1
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,42 @@
+"""The Typer app and the shared CLI plumbing (error reporting, config building, options)."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ..config import PipelineConfig, load_yaml, preset, replace_path
+
+app = typer.Typer(
+    name="patchrecon",
+    help="Photos → dense point cloud and mesh with unsupervised PatchMVSNet, on the CPU.",
+    no_args_is_help=True,
+    add_completion=False,
+    pretty_exceptions_enable=False,
+    rich_markup_mode="rich",
+)
+
+PresetOpt = typer.Option("default", "--preset", help="Config preset: fast, default or quality.")
+ConfigOpt = typer.Option(None, "--config", help="A config.yaml to start from (e.g. an earlier run's).")
+SetOpt = typer.Option(None, "--set", help="Override a config field: --set fusion.conf_threshold=0.6")
+OverwriteOpt = typer.Option(False, "--overwrite", help="Redo finished outputs instead of skipping them.")
+
+
+def build_config(preset_name: str = "default", config: Path | None = None,
+                 sets: list[str] | None = None) -> PipelineConfig:
+    """Preset or YAML file, then ``--set key=value`` overrides (values parsed as YAML scalars)."""
+    import yaml
+
+    conf = load_yaml(config) if config else preset(preset_name)
+    for item in sets or []:
+        key, sep, raw = item.partition("=")
+        if not sep:
+            from ..errors import PatchreconError
+
+            raise PatchreconError(f"--set expects key=value, got '{item}'")
+        value = yaml.safe_load(raw)
+        if isinstance(value, list):
+            value = tuple(value)
+        replace_path(conf, key.strip(), value)
+    return conf

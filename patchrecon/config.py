@@ -1,0 +1,279 @@
+"""Configuration: one documented dataclass per stage, named presets, YAML dump/load.
+
+Every run writes its resolved ``PipelineConfig`` to ``OUT/config.yaml`` so a result can be rerun.
+Stage modules take their own section (``conf.sfm``, ``conf.fusion``...). Override from Python with
+``replace_path(conf, "fusion.min_consistent_views", 3)``.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from .errors import PatchreconError
+
+
+@dataclass
+class SfMConfig:
+    max_image_size: int = 3200
+    """Longest image side used for feature extraction and for the undistorted workspace images."""
+    camera_model: str = "SIMPLE_RADIAL"
+    """COLMAP camera model for SfM (PINHOLE, SIMPLE_RADIAL, OPENCV, ...)."""
+    single_camera: bool = False
+    """All photos share one camera (same body, same zoom)."""
+    matcher: str = "auto"
+    """'exhaustive', 'sequential', 'spatial' or 'auto' (exhaustive up to ``exhaustive_max_images``)."""
+    exhaustive_max_images: int = 120
+    """Largest set matched exhaustively when ``matcher='auto'``; beyond it, sequential."""
+    mapper: str = "incremental"
+    """'incremental' (COLMAP) or 'global' (GLOMAP-style, where pycolmap has it)."""
+    num_threads: int = -1
+    """Threads for pycolmap (-1: all cores)."""
+    known_peak_threshold: float = 0.002
+    """SIFT peak threshold on the known-camera path (denser features than the 0.0067 default)."""
+    known_first_octave: int = -1
+    """SIFT first octave on the known-camera path (-1 upsamples: more small-scale features)."""
+    known_guided_matching: bool = True
+    """Guided matching on the known-camera path."""
+
+
+@dataclass
+class ViewsConfig:
+    num_sources: int = 10
+    """Source views stored per reference (ranked, best first)."""
+    theta0: float = 5.0
+    """Co-visibility score: preferred triangulation angle in degrees (MVSNet/COLMAP)."""
+    sigma1: float = 1.0
+    """Co-visibility score: spread below theta0 (degrees)."""
+    sigma2: float = 10.0
+    """Co-visibility score: spread above theta0 (degrees)."""
+    min_shared_points: int = 20
+    """A reference sharing fewer points than this with its sources gets geometric-fallback sources."""
+    min_points_for_range: int = 20
+    """A view with fewer own sparse points takes its depth range from the scene bounds."""
+    depth_percentiles: tuple[float, float] = (1.0, 99.0)
+    """Robust percentiles of the camera-z of a view's sparse points."""
+    depth_margin: float = 0.2
+    """The range is widened by this share of its length on both sides (and clamped above 0)."""
+
+
+@dataclass
+class ModelConfig:
+    backbone: str = "casmvsnet"
+    """Registry name: 'casmvsnet' (default, PatchMVSNet-MS) or 'mvsnet'."""
+    feature_channels: tuple[int, ...] = (32, 16, 8)
+    """Feature channels per stage (coarse→fine); mvsnet uses the first."""
+    num_depths: tuple[int, ...] = (48, 32, 8)
+    """Depth hypotheses per stage (coarse→fine); mvsnet uses the first (paper MVSNet: 192)."""
+    interval_ratios: tuple[float, ...] = (4.0, 2.0, 1.0)
+    """Hypothesis spacing per stage in units of the base interval."""
+    interval_scale: float = 1.06
+    """CasMVSNet's interval scale multiplying the ratios."""
+    reg_channels: int = 8
+    """Base channel width of the 3D U-Net regularisers."""
+
+
+@dataclass
+class LossConfig:
+    photometric: str = "patch"
+    """'patch' (PatchMVSNet) or 'pixel' (baseline) photometric consistency."""
+    patch_size: int = 3
+    """m: side of the square patch of the patch-wise loss."""
+    multiscale_merge: bool = True
+    """Merge patches of neighbouring cascade stages (cascade only)."""
+    w_photo: float = 0.8
+    """λ1: photometric (patch or pixel) term."""
+    w_ssim: float = 0.16
+    """λ2: SSIM term."""
+    w_geometric: float = 1.0
+    """λ3: robust geometric consistency with the best source (0 switches it off)."""
+    w_smooth: float = 0.01
+    """λ4: edge-aware first+second-order depth smoothness."""
+    w_feature: float = 1.0
+    """λ5: VGG-16 feature alignment (switched off with a warning when no weights are found)."""
+    stage_weights: tuple[float, ...] = (0.5, 1.0, 2.0)
+    """μ_k per cascade stage (coarse→fine)."""
+    image_norm: str = "unit"
+    """Images the losses compare: 'unit' ([0, 1]) or 'standardize' ((x − mean) / std per image)."""
+    best_k: int = 0
+    """Per-pixel robust selection of the k best sources for the photometric term (0: mean of all)."""
+    vgg_weights: str = ""
+    """Path of a torchvision-format vgg16 state dict; empty: env PATCHRECON_VGG16, hub cache, HED."""
+
+
+@dataclass
+class TrainConfig:
+    epochs: int = 6
+    """Passes over the training samples (paper: 6)."""
+    lr: float = 1e-3
+    """Adam learning rate (paper: 1e-3)."""
+    lr_halve_every: int = 2
+    """Halve the learning rate every this many epochs (paper: 2)."""
+    batch_size: int = 1
+    """Samples per step (paper: 2 on GPUs)."""
+    num_sources: int = 4
+    """Source views per training sample (paper: 4)."""
+    height: int = 256
+    """Training crop height (multiple of 32)."""
+    width: int = 320
+    """Training crop width (multiple of 32)."""
+    max_image_size: int = 640
+    """Images are resized so their longest side is at most this before cropping."""
+    max_steps: int = 0
+    """Stop after this many steps (0: no limit)."""
+    max_minutes: float = 0.0
+    """Stop after this many minutes (0: no limit)."""
+    seed: int = 0
+    device: str = "cpu"
+    """'cpu' or 'cuda'."""
+    bf16: bool = True
+    """bf16 autocast on CPUs with AMX/AVX-512-bf16 (and on CUDA)."""
+    num_threads: int = 0
+    """torch threads (0: torch's default)."""
+    checkpoint_every: int = 200
+    """Write a checkpoint every this many steps (and at the end)."""
+
+
+@dataclass
+class SelfSupConfig:
+    weights: str = "default"
+    """Start point: 'default' (shipped checkpoint), 'none' (random init) or a checkpoint path."""
+    steps: int = 150
+    """Adaptation steps on the scene's own views."""
+    max_minutes: float = 12.0
+    """Time budget; adaptation stops at whichever of steps / minutes comes first."""
+    lr: float = 2e-4
+    """Adam learning rate for adaptation."""
+
+
+@dataclass
+class DepthConfig:
+    num_views: int = 5
+    """N1: views per depth map, the reference included (paper's evaluation: 5)."""
+    max_image_size: int = 0
+    """Longest side of the depth maps (0: the workspace images' size)."""
+    weights: str = "default"
+    """'default', 'none', 'adapted' (the workspace checkpoint, else default) or a path."""
+    bf16: bool = True
+    """bf16 autocast where supported (verified against fp32 in the model benchmark)."""
+
+
+@dataclass
+class FusionConfig:
+    min_consistent_views: int = 4
+    """N2: sources that must agree with a pixel's depth (paper: 4; 3 favours completeness)."""
+    max_reproj_error: float = 1.0
+    """Pixels: reference → source → reference reprojection error allowed."""
+    max_depth_error: float = 0.01
+    """Relative depth difference allowed after the round trip."""
+    conf_threshold: float = 0.5
+    """Minimum network confidence (DTU papers use 0.8–0.9 with well-trained networks)."""
+    num_sources: int = 10
+    """Source views checked per reference (from scene.json, best first)."""
+
+
+@dataclass
+class MeshConfig:
+    depth: int = 9
+    """Poisson octree depth."""
+    density_quantile: float = 0.05
+    """Vertices whose Poisson density is below this quantile are trimmed."""
+    crop_to_sparse: bool = True
+    """Crop the mesh to the (slightly enlarged) bounding box of the fused points."""
+
+
+@dataclass
+class PipelineConfig:
+    sfm: SfMConfig = field(default_factory=SfMConfig)
+    views: ViewsConfig = field(default_factory=ViewsConfig)
+    model: ModelConfig = field(default_factory=ModelConfig)
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainConfig = field(default_factory=TrainConfig)
+    selfsup: SelfSupConfig = field(default_factory=SelfSupConfig)
+    depth: DepthConfig = field(default_factory=DepthConfig)
+    fusion: FusionConfig = field(default_factory=FusionConfig)
+    mesh: MeshConfig = field(default_factory=MeshConfig)
+    notes: list[str] = field(default_factory=list)
+    """What the run changed by itself (e.g. 'feature loss off: no VGG-16 weights')."""
+
+
+PRESETS: dict[str, dict[str, Any]] = {
+    "default": {},
+    "fast": {"selfsup.steps": 40, "depth.max_image_size": 640, "mesh.depth": 8},
+    "quality": {"selfsup.steps": 400, "selfsup.max_minutes": 30.0, "mesh.depth": 10},
+}
+
+
+def to_dict(conf: Any) -> Any:
+    """Dataclass tree → plain dict (tuples as lists) for YAML/JSON."""
+    if dataclasses.is_dataclass(conf):
+        return {f.name: to_dict(getattr(conf, f.name)) for f in dataclasses.fields(conf)}
+    if isinstance(conf, (list, tuple)):
+        return [to_dict(x) for x in conf]
+    return conf
+
+
+def from_dict(cls: type, d: dict) -> Any:
+    """Plain dict → dataclass ``cls``; unknown keys are an error naming the key."""
+    kwargs = {}
+    fields = {f.name: f for f in dataclasses.fields(cls)}
+    for k, v in (d or {}).items():
+        if k not in fields:
+            raise PatchreconError(f"unknown config key '{k}' for {cls.__name__}")
+        ftype = fields[k].type
+        sub = _dataclass_of(ftype)
+        kwargs[k] = from_dict(sub, v) if sub is not None and isinstance(v, dict) else _coerce(v, fields[k])
+    return cls(**kwargs)
+
+
+def _dataclass_of(ftype: Any) -> type | None:
+    name = ftype if isinstance(ftype, str) else getattr(ftype, "__name__", "")
+    obj = globals().get(name)
+    return obj if dataclasses.is_dataclass(obj) else None
+
+
+def _coerce(v: Any, f: dataclasses.Field) -> Any:
+    if isinstance(v, list) and "tuple" in str(f.type):
+        return tuple(v)
+    return v
+
+
+def replace_path(conf: Any, dotted: str, value: Any) -> None:
+    """Set ``conf.a.b = value`` for ``dotted='a.b'``, checking the key exists."""
+    *parents, last = dotted.split(".")
+    obj = conf
+    for p in parents:
+        if not hasattr(obj, p):
+            raise PatchreconError(f"unknown config key '{dotted}'")
+        obj = getattr(obj, p)
+    if not hasattr(obj, last):
+        raise PatchreconError(f"unknown config key '{dotted}'")
+    setattr(obj, last, value)
+
+
+def preset(name: str = "default") -> PipelineConfig:
+    """A fresh PipelineConfig with the named preset applied."""
+    if name not in PRESETS:
+        raise PatchreconError(f"unknown preset '{name}' (choose from {', '.join(PRESETS)})")
+    conf = PipelineConfig()
+    for k, v in PRESETS[name].items():
+        replace_path(conf, k, v)
+    return conf
+
+
+def dump_yaml(conf: PipelineConfig, path: Path) -> None:
+    from .workspace import write_text_atomic
+
+    write_text_atomic(Path(path), yaml.safe_dump(to_dict(conf), sort_keys=False))
+
+
+def load_yaml(path: Path) -> PipelineConfig:
+    try:
+        d = yaml.safe_load(Path(path).read_text()) or {}
+    except (OSError, yaml.YAMLError) as e:
+        raise PatchreconError(f"cannot read config {path}: {e}") from e
+    return from_dict(PipelineConfig, d)
