@@ -47,7 +47,7 @@ def scale_K(K: np.ndarray, sx: float, sy: float) -> np.ndarray:
     """Intrinsics after resizing an image by (sx, sy), with OpenCV pixel centres.
 
     Example:
-        >>> scale_K(np.array([[100., 0, 49.5], [0, 100, 49.5], [0, 0, 1]]), 0.5, 0.5)[0, 2]
+        >>> scale_K(np.array([[100., 0, 49.5], [0, 100, 49.5], [0, 0, 1]]), 0.5, 0.5)[0, 2].item()
         24.5
     """
     K = np.array(K, dtype=np.float64)
