@@ -26,7 +26,7 @@ def colmap_to_opencv_K(K: np.ndarray) -> np.ndarray:
     """COLMAP intrinsics (top-left pixel centre at 0.5) → patchrecon/OpenCV (at 0).
 
     Example:
-        >>> colmap_to_opencv_K(np.array([[500., 0, 320], [0, 500, 240], [0, 0, 1]]))[0, 2]
+        >>> colmap_to_opencv_K(np.array([[500., 0, 320], [0, 500, 240], [0, 0, 1]]))[0, 2].item()
         319.5
     """
     K = np.array(K, dtype=np.float64)
