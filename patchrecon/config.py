@@ -156,8 +156,8 @@ class DepthConfig:
     """N1: views per depth map, the reference included (paper's evaluation: 5)."""
     max_image_size: int = 0
     """Longest side of the depth maps (0: the workspace images' size)."""
-    weights: str = "default"
-    """'default', 'none', 'adapted' (the workspace checkpoint, else default) or a path."""
+    weights: str = "adapted"
+    """'adapted' (the workspace's adapted checkpoint, else 'default'), 'default', 'none' or a path."""
     bf16: bool = True
     """bf16 autocast where supported (verified against fp32 in the model benchmark)."""
 

@@ -1,0 +1,136 @@
+"""The `run` recipe: sfm → views → selfsupervise → depth → fuse (→ mesh), resumable stage by stage.
+
+Each stage is a module with a ``main()`` that reads only what the previous stage wrote into the
+workspace; this module only calls them in order, writes ``config.yaml`` first and prints one summary.
+"""
+
+from __future__ import annotations
+
+import time
+from dataclasses import dataclass
+from pathlib import Path
+
+from .config import PipelineConfig, dump_yaml
+from .errors import PatchreconError
+from .log import console, logger
+from .utils import peak_rss_mb
+from .workspace import Workspace
+
+
+@dataclass
+class RunOptions:
+    """What `run` does besides the per-stage configs."""
+
+    cameras: Path | None = None
+    """Known cameras (COLMAP model): triangulate only, no pose estimation."""
+    sparse: Path | None = None
+    """An existing SfM result to reuse."""
+    adapt: bool = True
+    """Self-supervise the network on the scene before depth inference."""
+    mesh: bool = False
+    """Also build a Poisson mesh."""
+    overwrite: bool = False
+    """Redo every stage instead of resuming."""
+
+
+STAGES = ("sfm", "views", "selfsupervise", "depth", "fuse", "mesh")
+
+
+def run(images: Path, out: Path, conf: PipelineConfig | None = None,
+        opts: RunOptions | None = None) -> Workspace:
+    """Photos in ``images`` → reconstruction in ``out``. Returns the workspace."""
+    conf = conf or PipelineConfig()
+    opts = opts or RunOptions()
+    images, out = Path(images), Path(out)
+    if not images.is_dir():
+        raise PatchreconError(f"image folder {images} does not exist")
+    ws = Workspace(out)
+    out.mkdir(parents=True, exist_ok=True)
+    dump_yaml(conf, ws.config_yaml)
+    t0 = time.perf_counter()
+    for stage in stages_for(opts):
+        logger.info(f"── {stage}")
+        STAGE_RUNNERS[stage](conf, images, ws, opts)
+        dump_yaml(conf, ws.config_yaml)  # stages may record notes (e.g. a switched-off loss term)
+    summary = ws.read_summary()
+    summary["run"] = {"seconds": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
+                      "stages": list(stages_for(opts))}
+    from .workspace import write_json_atomic
+
+    write_json_atomic(ws.summary_json, summary)
+    print_summary(ws)
+    return ws
+
+
+def stages_for(opts: RunOptions) -> list[str]:
+    """The stages `run` executes for these options, in order."""
+    skip = set()
+    if not opts.adapt:
+        skip.add("selfsupervise")
+    if not opts.mesh:
+        skip.add("mesh")
+    return [s for s in STAGES if s not in skip]
+
+
+def _sfm(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
+    from . import sfm
+
+    sfm.main(conf.sfm, images, ws.root, cameras=opts.cameras, sparse=opts.sparse, overwrite=opts.overwrite)
+
+
+def _views(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
+    from . import views
+
+    views.main(conf.views, ws.root, overwrite=opts.overwrite)
+
+
+def _selfsupervise(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
+    from . import train
+
+    train.selfsupervise(conf, ws.root, overwrite=opts.overwrite)
+
+
+def _depth(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
+    from . import depth
+
+    depth.main(conf.depth, conf.model, ws.root, overwrite=opts.overwrite)
+
+
+def _fuse(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
+    from . import fusion
+
+    fusion.main(conf.fusion, ws.root, overwrite=opts.overwrite)
+
+
+def _mesh(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
+    from . import mesh
+
+    mesh.main(conf.mesh, ws.root, overwrite=opts.overwrite)
+
+
+STAGE_RUNNERS = {"sfm": _sfm, "views": _views, "selfsupervise": _selfsupervise, "depth": _depth,
+                 "fuse": _fuse, "mesh": _mesh}
+
+
+def print_summary(ws: Workspace) -> None:
+    """One table: what each stage did, its wall time and peak memory, and where the outputs are."""
+    from rich.table import Table
+
+    summary = ws.read_summary()
+    table = Table(title=f"patchrecon run → {ws.root}", show_lines=False)
+    for col in ("stage", "result", "seconds", "peak MiB"):
+        table.add_column(col)
+    for stage in STAGES:
+        info = summary.get(stage)
+        if info is None:
+            continue
+        result = ", ".join(f"{k}={_fmt(v)}" for k, v in info.items()
+                           if k not in ("seconds", "peak_rss_mb") and not isinstance(v, (dict, list)))
+        table.add_row(stage, result[:90], _fmt(info.get("seconds", "")), _fmt(info.get("peak_rss_mb", "")))
+    console.print(table)
+    outputs = [p for p in (ws.fused_ply, ws.mesh_ply, ws.depth, ws.scene_json) if p.exists()]
+    console.print("outputs: " + "  ".join(str(p) for p in outputs))
+
+
+def _fmt(v: object) -> str:
+    return f"{v:.3g}" if isinstance(v, float) else str(v)
