@@ -17,6 +17,16 @@ app = typer.Typer(
     rich_markup_mode="rich",
 )
 
+
+
+@app.callback()
+def _root() -> None:
+    """Photos → dense point cloud and mesh with unsupervised PatchMVSNet, on the CPU.
+
+    Add --verbose to any command for tracebacks and third-party logs.
+    """
+
+
 PresetOpt = typer.Option("default", "--preset", help="Config preset: fast, default or quality.")
 ConfigOpt = typer.Option(None, "--config", help="A config.yaml to start from (e.g. an earlier run's).")
 SetOpt = typer.Option(None, "--set", help="Override a config field: --set fusion.conf_threshold=0.6")

@@ -1,0 +1,29 @@
+"""CLI plumbing: help, one-line errors with non-zero exit codes, --set overrides."""
+
+import pytest
+
+from patchrecon.cli import main
+from patchrecon.cli.app import build_config
+from patchrecon.errors import PatchreconError
+
+
+def test_help_lists_the_pipeline(capsys):
+    assert main(["--help"]) == 0
+    out = capsys.readouterr().out
+    assert "run" in out
+
+
+def test_run_on_missing_folder_is_one_red_line(tmp_path, capsys):
+    code = main(["run", str(tmp_path / "nope"), str(tmp_path / "out")])
+    err = capsys.readouterr().err.strip().splitlines()
+    assert code == 1
+    assert len(err) == 1 and "does not exist" in err[0]
+
+
+def test_set_overrides_and_bad_keys():
+    conf = build_config("default", None, ["fusion.conf_threshold=0.7", "model.num_depths=[16, 8, 4]"])
+    assert conf.fusion.conf_threshold == 0.7 and conf.model.num_depths == (16, 8, 4)
+    with pytest.raises(PatchreconError, match="unknown config key"):
+        build_config("default", None, ["fusion.nope=1"])
+    with pytest.raises(PatchreconError, match="key=value"):
+        build_config("default", None, ["fusion.conf_threshold"])
