@@ -1,0 +1,1 @@
+"""The network: differentiable warping, the MVSNet / CascadeMVSNet backbones, checkpoints."""

@@ -1,0 +1,230 @@
+"""Differentiable warping between views: plane-sweep homographies, inverse warping, re-projection.
+
+Conventions (see INTERFACES.md): OpenCV pixel centres — pixel (col u, row v) is centred at (u, v);
+``grid_sample`` with ``align_corners=True`` so that x_norm = 2u/(W−1) − 1. Extrinsics are 4x4
+world→camera matrices; ``src_from_ref`` maps reference-camera points into the source camera.
+K is given at the resolution of the tensor it describes (K_ref at the reference depth / output size,
+K_src at the size of the source tensor being sampled). Geometry always runs in float32, also under
+bf16 autocast, because pixel coordinates of 1600-pixel images do not fit bf16's 8-bit mantissa.
+Everything is differentiable with respect to depth (and the sampled tensors).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+
+EPS_Z = 1e-6
+"""Points with camera z below this (in front-of-camera sense) are invalid."""
+
+
+def relative_pose(E_ref: torch.Tensor, E_src: torch.Tensor) -> torch.Tensor:
+    """src_from_ref = E_src · E_ref⁻¹ for world→camera extrinsics.
+
+    Args:
+        E_ref, E_src: (B, 4, 4) world→camera (rigid: [R|t] over [0 0 0 1]).
+    Returns:
+        (B, 4, 4) reference-camera → source-camera transform.
+
+    Example:
+        >>> E = torch.eye(4)[None].clone(); E[0, 0, 3] = 1.0
+        >>> relative_pose(E, E)[0].allclose(torch.eye(4))
+        True
+    """
+    dtype = _geom_dtype(E_ref, E_src)
+    E_ref = E_ref.to(dtype)
+    R, t = E_ref[:, :3, :3], E_ref[:, :3, 3:]
+    inv = torch.zeros_like(E_ref)
+    inv[:, :3, :3] = R.transpose(1, 2)
+    inv[:, :3, 3:] = -R.transpose(1, 2) @ t
+    inv[:, 3, 3] = 1.0
+    return E_src.to(dtype) @ inv
+
+
+def scale_intrinsics(K: torch.Tensor, sx: float, sy: float | None = None) -> torch.Tensor:
+    """Intrinsics of an image resized by (sx, sy), pixel-centre aware (same as ``scene.scale_K``).
+
+    Args:
+        K: (..., 3, 3).
+    Returns:
+        (..., 3, 3) with fx·sx, fy·sy, c' = (c + 0.5)·s − 0.5.
+
+    Example:
+        >>> scale_intrinsics(torch.tensor([[100., 0, 49.5], [0, 100, 49.5], [0, 0, 1]]), 0.5)[0, 2].item()
+        24.5
+    """
+    sy = sx if sy is None else sy
+    K = K.clone().to(_geom_dtype(K))
+    K[..., 0, :] *= sx
+    K[..., 1, :] *= sy
+    K[..., 0, 2] += 0.5 * sx - 0.5
+    K[..., 1, 2] += 0.5 * sy - 0.5
+    return K
+
+
+def pixel_grid(H: int, W: int, device=None, dtype=torch.float32) -> torch.Tensor:
+    """(3, H·W) homogeneous pixel centres [u, v, 1], row-major (v outer, u inner).
+
+    Example:
+        >>> pixel_grid(2, 3)[:, 4].tolist()
+        [1.0, 1.0, 1.0]
+    """
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=dtype, device=device),
+        torch.arange(W, dtype=dtype, device=device),
+        indexing="ij",
+    )
+    return torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(H * W, dtype=dtype, device=device)])
+
+
+def _geom_dtype(*xs: torch.Tensor) -> torch.dtype:
+    """float64 if any input is float64 (tests, gradcheck), else float32."""
+    return torch.float64 if any(x.dtype == torch.float64 for x in xs) else torch.float32
+
+
+def _ref_rays_in_src(K_ref, K_src, src_from_ref, H, W, dtype=torch.float32):
+    """a = K_src·R·K_ref⁻¹·[u, v, 1] (B, 3, H·W) and b = K_src·t (B, 3, 1): proj(d) = a·d + b."""
+    K_ref, K_src, T = K_ref.to(dtype), K_src.to(dtype), src_from_ref.to(dtype)
+    P = K_src @ T[:, :3, :3] @ torch.linalg.inv(K_ref)
+    a = P @ pixel_grid(H, W, K_ref.device, dtype)
+    b = K_src @ T[:, :3, 3:]
+    return a, b
+
+
+def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+    """Camera-frame points of a depth map: X = d·K⁻¹·[u, v, 1].
+
+    Args:
+        depth: (B, H, W); K: (B, 3, 3) at (H, W).
+    Returns:
+        (B, 3, H, W) points in the camera frame (same float dtype as ``depth``, at least float32).
+    """
+    B, H, W = depth.shape
+    dtype = _geom_dtype(depth, K)
+    rays = torch.linalg.inv(K.to(dtype)) @ pixel_grid(H, W, depth.device, dtype)
+    return (rays * depth.to(dtype).reshape(B, 1, H * W)).reshape(B, 3, H, W)
+
+
+def _to_grid(uvz: torch.Tensor, Hs: int, Ws: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """Projected homogeneous points (B, 3, ...) → (grid (B, ..., 2) normalised, uv pixels, z)."""
+    z = uvz[:, 2]
+    uv = uvz[:, :2] / z.clamp(min=EPS_Z).unsqueeze(1)
+    scale = torch.tensor([2.0 / max(Ws - 1, 1), 2.0 / max(Hs - 1, 1)], device=uv.device, dtype=uv.dtype)
+    shape = [1, 2] + [1] * (uv.dim() - 2)
+    grid = uv * scale.view(shape) - 1.0
+    # Points behind the camera go far outside so that zero padding samples 0 there.
+    grid = torch.where((z > EPS_Z).unsqueeze(1), grid, torch.full_like(grid, -4.0))
+    return grid.movedim(1, -1), uv.movedim(1, -1), z
+
+
+def homography_warp(
+    src_feat: torch.Tensor,
+    K_ref: torch.Tensor,
+    K_src: torch.Tensor,
+    src_from_ref: torch.Tensor,
+    depth_hyps: torch.Tensor,
+    size: tuple[int, int] | None = None,
+) -> torch.Tensor:
+    """Sample source features on the reference frustum at each depth hypothesis (plane sweep).
+
+    Args:
+        src_feat: (B, C, Hs, Ws) source feature map (K_src at this size).
+        K_ref: (B, 3, 3) at the output size (H, W); K_src: (B, 3, 3).
+        src_from_ref: (B, 4, 4).
+        depth_hyps: (B, D, H, W) per-pixel hypotheses, or (B, D) fronto-parallel planes (then the
+            output size is ``size`` or, by default, the source's (Hs, Ws)).
+    Returns:
+        (B, C, D, H, W) warped features, 0 where the point is behind the source camera or outside
+        its image; float32 (float64 for float64 input; bf16 features are sampled in float32).
+    """
+    B, C, Hs, Ws = src_feat.shape
+    if depth_hyps.dim() == 2:
+        H, W = size if size is not None else (Hs, Ws)
+        D = depth_hyps.shape[1]
+        d = depth_hyps.view(B, 1, D, 1)
+    else:
+        D, H, W = depth_hyps.shape[1:]
+        d = depth_hyps.reshape(B, 1, D, H * W)
+    dtype = _geom_dtype(depth_hyps, src_feat)
+    with torch.autocast(src_feat.device.type, enabled=False):
+        a, b = _ref_rays_in_src(K_ref, K_src, src_from_ref, H, W, dtype)
+        d = d.to(dtype)
+        proj = a.unsqueeze(2) * d + b.unsqueeze(-1)  # (B, 3, D, H·W)
+        grid = _to_grid(proj, Hs, Ws)[0].reshape(B, D * H, W, 2)
+        src, grid = _same_precision(src_feat, grid)
+        out = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    return out.view(B, C, D, H, W)
+
+
+def _same_precision(src: torch.Tensor, grid: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """float64 stays float64; anything else (bf16, fp16) is sampled in float32 (precise grid)."""
+    if src.dtype == torch.float64 or grid.dtype == torch.float64:
+        return src.double(), grid.double()
+    return src.float(), grid.float()
+
+
+def reproject(
+    depth_ref: torch.Tensor, K_ref: torch.Tensor, K_src: torch.Tensor, src_from_ref: torch.Tensor
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Project every reference pixel, lifted to its depth, into the source camera.
+
+    Args:
+        depth_ref: (B, H, W) reference depth (camera z); K_ref (B, 3, 3) at (H, W); K_src (B, 3, 3).
+        src_from_ref: (B, 4, 4).
+    Returns:
+        uv_src (B, H, W, 2) source pixel coordinates (u = column, v = row; divided by max(z, eps)),
+        z_src (B, H, W) the point's depth in the source camera.
+
+    Example:
+        >>> K = torch.tensor([[[100., 0, 15.5], [0, 100, 11.5], [0, 0, 1]]])
+        >>> uv, z = reproject(torch.full((1, 24, 32), 2.0), K, K, torch.eye(4)[None])
+        >>> uv[0, 3, 5].tolist(), z[0, 3, 5].item()
+        ([5.0, 3.0], 2.0)
+    """
+    B, H, W = depth_ref.shape
+    dtype = _geom_dtype(depth_ref)
+    with torch.autocast(depth_ref.device.type, enabled=False):
+        a, b = _ref_rays_in_src(K_ref, K_src, src_from_ref, H, W, dtype)
+        proj = a * depth_ref.to(dtype).reshape(B, 1, H * W) + b  # (B, 3, H·W)
+        z = proj[:, 2]
+        uv = proj[:, :2] / z.clamp(min=EPS_Z).unsqueeze(1)
+    return uv.movedim(1, -1).reshape(B, H, W, 2), z.reshape(B, H, W)
+
+
+def uv_to_grid(uv: torch.Tensor, Hs: int, Ws: int) -> torch.Tensor:
+    """Pixel coordinates (..., 2) → grid_sample coordinates for align_corners=True (x = 2u/(W−1) − 1)."""
+    scale = torch.tensor([2.0 / max(Ws - 1, 1), 2.0 / max(Hs - 1, 1)], device=uv.device, dtype=uv.dtype)
+    return uv * scale - 1.0
+
+
+def valid_mask(uv: torch.Tensor, z: torch.Tensor, Hs: int, Ws: int) -> torch.Tensor:
+    """(B, H, W) bool: in front of the source camera (z > eps) and inside [0, Ws−1]×[0, Hs−1]."""
+    u, v = uv[..., 0], uv[..., 1]
+    return (z > EPS_Z) & (u >= 0) & (u <= Ws - 1) & (v >= 0) & (v <= Hs - 1)
+
+
+def inverse_warp(
+    src: torch.Tensor,
+    depth_ref: torch.Tensor,
+    K_ref: torch.Tensor,
+    K_src: torch.Tensor,
+    src_from_ref: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Render the source tensor in the reference view using the reference depth (backward warping).
+
+    Args:
+        src: (B, C, Hs, Ws) image / unfolded patch image / feature map; K_src at (Hs, Ws).
+        depth_ref: (B, H, W); K_ref (B, 3, 3) at (H, W); src_from_ref (B, 4, 4).
+    Returns:
+        warped (B, C, H, W) (float32, float64 for float64 input; 0 where invalid) and valid (B, 1, H, W) float
+        (1 where the point is in front of the source camera and inside its image).
+    """
+    Hs, Ws = src.shape[-2:]
+    uv, z = reproject(depth_ref, K_ref, K_src, src_from_ref)
+    valid = valid_mask(uv, z, Hs, Ws).unsqueeze(1)
+    grid = uv_to_grid(uv, Hs, Ws)
+    with torch.autocast(src.device.type, enabled=False):
+        src, grid = _same_precision(src, grid)
+        warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
+    warped = warped * valid.to(warped.dtype)
+    return warped, valid.float()
