@@ -174,6 +174,8 @@ class FusionConfig:
     """Minimum network confidence (DTU papers use 0.8–0.9 with well-trained networks)."""
     num_sources: int = 10
     """Source views checked per reference (from scene.json, best first)."""
+    normal_step: int = 2
+    """Point normals from the reference depth map: central differences this many pixels apart."""
 
 
 @dataclass

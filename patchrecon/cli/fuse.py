@@ -1,0 +1,40 @@
+"""`patchrecon fuse WORKSPACE`: geometric-consistency fusion of the depth maps into fused.ply."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ..config import replace_path
+from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
+
+
+@app.command()
+def fuse(
+    workspace: Path = typer.Argument(..., help="Workspace with scene.json and depth/ maps."),
+    min_consistent_views: int = typer.Option(
+        None, "--min-consistent-views", help="N2: sources that must agree (default 4; 3 for completeness)."),
+    max_reproj_error: float = typer.Option(None, "--max-reproj-error", help="Round-trip error, pixels (1)."),
+    max_depth_error: float = typer.Option(None, "--max-depth-error", help="Relative depth error (0.01)."),
+    conf_threshold: float = typer.Option(None, "--conf-threshold", help="Minimum confidence (0.5)."),
+    num_sources: int = typer.Option(None, "--num-sources", help="Sources checked per view (10)."),
+    preset: str = PresetOpt,
+    config: Path = ConfigOpt,
+    set_: list[str] = SetOpt,
+    overwrite: bool = OverwriteOpt,
+) -> None:
+    """Fuse the depth maps of WORKSPACE into WORKSPACE/fused.ply (points, normals, colours)."""
+    from .. import fusion
+    from ..log import console
+    from ..workspace import Workspace
+
+    conf = build_config(preset, config, set_)
+    for key, value in {"min_consistent_views": min_consistent_views, "max_reproj_error": max_reproj_error,
+                       "max_depth_error": max_depth_error, "conf_threshold": conf_threshold,
+                       "num_sources": num_sources}.items():
+        if value is not None:
+            replace_path(conf, f"fusion.{key}", value)
+    path = fusion.main(conf.fusion, workspace, overwrite=overwrite)
+    info = Workspace(workspace).read_summary().get("fuse", {})
+    console.print(f"{info.get('points', '?')} points from {info.get('views_fused', '?')} views → {path}")

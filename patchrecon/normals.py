@@ -1,0 +1,67 @@
+"""Back-projection and surface normals from a depth map (vectorised numpy).
+
+Normals are in the *camera* frame (x right, y down, z forward), unit length and facing the camera
+(n · X < 0), as COLMAP's normal maps; rotate them to the world with ``R.T @ n``. Pixels whose
+neighbourhood has no valid depth or straddles a depth jump get the zero vector.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+
+
+def pixel_rays(K: np.ndarray, height: int, width: int) -> np.ndarray:
+    """(H, W, 3) float32 rays K⁻¹·[u, v, 1] with OpenCV pixel centres (z = 1).
+
+    Example:
+        >>> pixel_rays(np.array([[2., 0, 1], [0, 2, 1], [0, 0, 1]]), 3, 3)[2, 2].tolist()
+        [0.5, 0.5, 1.0]
+    """
+    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
+    pix = np.stack([u, v, np.ones_like(u)], -1)
+    return (pix @ np.linalg.inv(np.asarray(K, np.float64)).T).astype(np.float32)
+
+
+def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
+    """Camera-frame points (H, W, 3) float32 of a depth map (H, W) (camera z) with intrinsics K."""
+    depth = np.asarray(depth, np.float32)
+    return pixel_rays(K, *depth.shape) * depth[..., None]
+
+
+def normals_from_depth(depth: np.ndarray, K: np.ndarray, step: int = 1,
+                       max_rel_jump: float = 0.1) -> np.ndarray:
+    """Unit normals (H, W, 3) float32, camera frame, facing the camera; 0 where undefined.
+
+    Central differences of the back-projected points ``step`` pixels either side (one-sided at the
+    image border). A pixel is undefined when it or a neighbour used has no depth, or when the two
+    neighbours along an axis differ by more than ``max_rel_jump`` × its depth (an occlusion edge).
+
+    Example:
+        >>> K = np.array([[50., 0, 10], [0, 50, 10], [0, 0, 1]])
+        >>> n = normals_from_depth(np.full((21, 21), 2.0), K)   # fronto-parallel plane
+        >>> np.round(n[10, 10], 6).tolist()
+        [0.0, 0.0, -1.0]
+    """
+    depth = np.asarray(depth, np.float32)
+    s = max(int(step), 1)
+    P = np.pad(backproject(depth, K), ((s, s), (s, s), (0, 0)), mode="edge")
+    d = np.pad(depth, s, mode="edge")
+    h, w = depth.shape
+    right, left = P[s:s + h, 2 * s:], P[s:s + h, :w]
+    down, up = P[2 * s:, s:s + w], P[:h, s:s + w]
+    n = np.cross(down - up, right - left)  # y down × x right = −z: toward the camera
+    norm = np.linalg.norm(n, axis=-1, keepdims=True)
+    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
+    n *= -np.sign(np.sum(n * P[s:s + h, s:s + w], -1, keepdims=True) + 1e-20)
+    n[~_defined(d, depth, s, max_rel_jump)] = 0
+    return n.astype(np.float32)
+
+
+def _defined(d: np.ndarray, depth: np.ndarray, s: int, max_rel_jump: float) -> np.ndarray:
+    """(H, W) bool: the pixel and its 4 neighbours have depth and no jump across them."""
+    h, w = depth.shape
+    r, l_ = d[s:s + h, 2 * s:], d[s:s + h, :w]
+    dn, up = d[2 * s:, s:s + w], d[:h, s:s + w]
+    ok = (depth > 0) & (r > 0) & (l_ > 0) & (dn > 0) & (up > 0)
+    limit = max_rel_jump * depth
+    return ok & (np.abs(r - l_) <= limit) & (np.abs(dn - up) <= limit)
