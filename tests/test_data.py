@@ -236,3 +236,65 @@ def test_fit_K_to_quarter_resolution_cams() -> None:
     assert K4[0, 0] == pytest.approx(4 * 361.5) and K4[0, 2] == pytest.approx((82.0 + 0.5) * 4 - 0.5)
     full = np.array([[500.0, 0, 319.5], [0, 500.0, 255.5], [0, 0, 1]])
     assert np.array_equal(data._fit_K_to_image(full, 640, 512, Path("cam.txt")), full)
+
+
+# -- MVSNet-format datasets ----------------------------------------------------------------------
+
+
+def _export_mvsnet(plane: Path, root: Path, layout: str, cam_format: str = "mvsnet") -> Scene:
+    """Write the plane scene as BlendedMVS / generic MVSNet / DTU-training layout (GT depth traps too)."""
+    mvsnet = pytest.importorskip("patchrecon.io.mvsnet")
+    scene = Scene.from_json(plane / "scene.json")
+    n = len(scene.views)
+    pairs = {i: ([(i + k) % n for k in (1, 2, 3)], [3.0, 2.0, 1.0]) for i in range(n)}
+    img_dir = {"blended": root / "blended_images", "generic": root / "images"}.get(layout)
+    cam_dir = root / ("Cameras/train" if layout == "dtu" else "cams")
+    cam_dir.mkdir(parents=True)
+    for i, v in enumerate(scene.views):
+        # DTU training cams describe a 4x smaller image than the photos
+        K = v.scaled_K(v.width // 4, v.height // 4) if layout == "dtu" else v.K
+        mvsnet.write_cam(cam_dir / mvsnet.cam_name(i), K, v.cam_from_world, v.depth_min, v.depth_max,
+                         cam_format=cam_format)
+        img = cv2.imread(str(plane / "images" / v.name))
+        if layout == "dtu":
+            for light in range(2):
+                out = root / "Rectified" / "scan3_train" / f"rect_{i + 1:03d}_{light}_r5000.png"
+                out.parent.mkdir(parents=True, exist_ok=True)
+                cv2.imwrite(str(out), img)
+            (root / "Depths" / "scan3_train").mkdir(parents=True, exist_ok=True)
+            (root / "Depths" / "scan3_train" / f"depth_map_{i:04d}.pfm").write_bytes(b"trap")
+        else:
+            img_dir.mkdir(parents=True, exist_ok=True)
+            cv2.imwrite(str(img_dir / f"{i:08d}.jpg"), img, [cv2.IMWRITE_JPEG_QUALITY, 100])
+            if layout == "blended":
+                cv2.imwrite(str(img_dir / f"{i:08d}_masked.jpg"), img * 0)
+                (root / "rendered_depth_maps").mkdir(exist_ok=True)
+                (root / "rendered_depth_maps" / f"{i:08d}.pfm").write_bytes(b"trap")
+    pair_path = {"blended": cam_dir / "pair.txt", "generic": root / "pair.txt",
+                 "dtu": root / "Cameras" / "pair.txt"}[layout]
+    mvsnet.write_pair(pair_path, pairs)
+    return scene
+
+
+@pytest.mark.parametrize("layout", ["blended", "generic", "dtu"])
+def test_mvsnet_layouts(tmp_path: Path, plane: Path, layout: str) -> None:
+    root = tmp_path / "ds" / ("dtu" if layout == "dtu" else "scene1")
+    ref = _export_mvsnet(plane, root, layout)
+    scenes = data.find_scenes([tmp_path / "ds"] if layout != "dtu" else [root])
+    assert len(scenes) == 1
+    s = scenes[0]
+    assert len(s) == 5 and [v.sources for v in s.views][0] == [1, 2, 3]
+    assert len(s.images[0]) == (2 if layout == "dtu" else 1)
+    assert all("masked" not in p.name for alts in s.images for p in alts)
+    for v, r in zip(s.views, ref.views, strict=True):
+        np.testing.assert_allclose(v.K, r.K, atol=1e-6)
+        np.testing.assert_allclose(v.cam_from_world, r.cam_from_world, atol=1e-9)
+        assert v.depth_min == pytest.approx(r.depth_min) and v.depth_max == pytest.approx(r.depth_max)
+    ds = data.MVSDataset(scenes, num_sources=3, height=64, width=96, max_image_size=0)
+    assert _warp_error(ds.sample(0, 1, np.random.default_rng(1))) < 0.03
+
+
+def test_mvsnet_patchmatchnet_depth_lines(tmp_path: Path, plane: Path) -> None:
+    ref = _export_mvsnet(plane, tmp_path / "scene", "generic", cam_format="patchmatchnet")
+    s = data.find_scenes([tmp_path / "scene"])[0]
+    assert s.views[0].depth_max == pytest.approx(ref.views[0].depth_max)

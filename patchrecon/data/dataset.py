@@ -189,8 +189,9 @@ class MVSDataset(torch.utils.data.Dataset):
 
 
 def build_dataset(paths: list[Path], num_sources: int = 4, height: int = 256, width: int = 320,
-                  max_image_size: int = 640, seed: int = 0, random: bool = True) -> MVSDataset:
+                  max_image_size: int = 640, seed: int = 0, random: bool = True,
+                  cam_format: str = "auto") -> MVSDataset:
     """``MVSDataset`` over every scene found under ``paths`` (see ``find_scenes``)."""
-    scenes = find_scenes(paths)
+    scenes = find_scenes(paths, cam_format)
     logger.info(f"training data: {len(scenes)} scene(s), {sum(len(s) for s in scenes)} views")
     return MVSDataset(scenes, num_sources, height, width, max_image_size, seed, random)

@@ -46,20 +46,48 @@ def read_workspace(root: Path) -> SceneData:
     return SceneData(name=root.name, views=scene.views, images=images, meta=scene.meta)
 
 
-def _read_cam(path: Path) -> tuple[np.ndarray, np.ndarray, float | None, float | None]:
-    """MVSNet ``cam.txt`` → (E (4, 4) world→camera, K (3, 3), depth_min, depth_max)."""
+def read_cams(files: dict[int, Path], cam_format: str = "auto", depth_num: int = 192
+              ) -> dict[int, tuple[np.ndarray, np.ndarray, float | None, float | None]]:
+    """MVSNet ``cam.txt`` files → {id: (E (4, 4) world→camera, K (3, 3), depth_min, depth_max)}.
+
+    The depth line's convention (MVSNet ``MIN INTERVAL`` or PatchmatchNet ``MIN MAX``) is detected
+    from the scene geometry when ``cam_format='auto'`` (``io.mvsnet.detect_cam_format``).
+    """
     from ..io import mvsnet
 
-    cam = mvsnet.read_cam(path)
-    return (np.asarray(cam.extrinsic, np.float64), np.asarray(cam.K, np.float64),
-            cam.depth_min, cam.depth_max)
+    cams = {vid: mvsnet.read_cam(f) for vid, f in files.items()}
+    if cam_format == "auto":
+        cam_format = mvsnet.detect_cam_format(list(cams.values()), _centre_depths(list(cams.values())),
+                                              depth_num)
+    out = {}
+    for vid, cam in cams.items():
+        rng = mvsnet.cam_depth_range(cam, cam_format, depth_num)
+        out[vid] = (np.asarray(cam.extrinsic, np.float64), np.asarray(cam.K, np.float64),
+                    *(rng if rng else (None, None)))
+    return out
+
+
+def _centre_depths(cams: list) -> np.ndarray:
+    """Camera-z of the point nearest to all optical axes (NaN when the axes are near parallel)."""
+    A, b = np.zeros((3, 3)), np.zeros(3)
+    for c in cams:
+        R, t = c.extrinsic[:3, :3], c.extrinsic[:3, 3]
+        z, C = R[2], -R.T @ t
+        P = np.eye(3) - np.outer(z, z)
+        A += P
+        b += P @ C
+    if np.linalg.cond(A) > 1e6:
+        return np.full(len(cams), np.nan)
+    X = np.linalg.solve(A, b)
+    return np.array([(c.extrinsic[:3, :3] @ X + c.extrinsic[:3, 3])[2] for c in cams])
 
 
 def _read_pair(path: Path) -> dict[int, list[tuple[int, float]]]:
     """MVSNet ``pair.txt`` → {view id: [(source id, score), ...] best first}."""
     from ..io import mvsnet
 
-    return {int(k): [(int(s), float(c)) for s, c in v] for k, v in mvsnet.read_pair(path).items()}
+    return {int(k): list(zip(map(int, s), map(float, c), strict=True))
+            for k, (s, c) in mvsnet.read_pair(path).items()}
 
 
 _ID = re.compile(r"(\d+)")
@@ -86,15 +114,17 @@ def _fit_K_to_image(K: np.ndarray, width: int, height: int, where: Path) -> np.n
 
 
 def _views_from_cams(cam_files: dict[int, Path], image_files: dict[int, list[Path]],
-                     pairs: dict[int, list[tuple[int, float]]], where: Path) -> tuple[list[View], list]:
+                     pairs: dict[int, list[tuple[int, float]]], where: Path, cam_format: str = "auto"
+                     ) -> tuple[list[View], list]:
     """Views for the ids that have a camera and at least one image; sources from ``pairs``."""
     ids = sorted(set(cam_files) & set(image_files))
     if not ids:
         raise PatchreconError(f"{where}: no view has both a cam.txt and an image")
+    cams = read_cams({vid: cam_files[vid] for vid in ids}, cam_format)
     index = {vid: i for i, vid in enumerate(ids)}
     views, images = [], []
     for vid in ids:
-        E, K, dmin, dmax = _read_cam(cam_files[vid])
+        E, K, dmin, dmax = cams[vid]
         h, w = _image_size(image_files[vid][0])
         srcs = [(index[s], c) for s, c in pairs.get(vid, []) if s in index and s != vid]
         views.append(View(name=image_files[vid][0].name, width=w, height=h,
@@ -125,7 +155,7 @@ def _ids(files: list[Path]) -> dict[int, list[Path]]:
 MVSNET_IMAGE_DIRS = ("images", "blended_images", "rectified", "Rectified")
 
 
-def read_mvsnet_scene(root: Path) -> SceneData:
+def read_mvsnet_scene(root: Path, cam_format: str = "auto") -> SceneData:
     """An MVSNet-format scene: ``cams/<id:08d>_cam.txt``, ``pair.txt`` (or ``cams/pair.txt``), images
     named by id in ``images/`` or ``blended_images/`` (BlendedMVS ``*_masked`` files are skipped)."""
     root = Path(root)
@@ -136,11 +166,11 @@ def read_mvsnet_scene(root: Path) -> SceneData:
     files = [p for p in list_images(image_dir) if "masked" not in p.stem]
     pair = next((p for p in (root / "pair.txt", root / "cams" / "pair.txt") if p.exists()), None)
     pairs = _read_pair(pair) if pair else {}
-    views, images = _views_from_cams(cam_files, _ids(files), pairs, root)
+    views, images = _views_from_cams(cam_files, _ids(files), pairs, root, cam_format)
     return SceneData(name=root.name, views=views, images=images, meta={"format": "mvsnet"})
 
 
-def read_dtu_training(root: Path) -> list[SceneData]:
+def read_dtu_training(root: Path, cam_format: str = "auto") -> list[SceneData]:
     """MVSNet's DTU training layout: ``Cameras/[train/]<id:08d>_cam.txt``, ``Cameras/pair.txt``,
     ``Rectified/<scan>_train/rect_<id+1:03d>_<light>_r5000.png``; one scene per scan, the 7 lightings
     as alternative images of each view. (``Depths/`` is never read.)"""
@@ -157,7 +187,7 @@ def read_dtu_training(root: Path) -> list[SceneData]:
             if vid is not None:
                 by_id.setdefault(vid - 1, []).append(f)  # DTU image numbers start at 1
         if by_id:
-            views, images = _views_from_cams(cam_files, by_id, pairs, scan)
+            views, images = _views_from_cams(cam_files, by_id, pairs, scan, cam_format)
             scenes.append(SceneData(name=scan.name, views=views, images=images, meta={"format": "dtu"}))
     return scenes
 
@@ -172,15 +202,19 @@ def _kind(path: Path) -> str | None:
     return None
 
 
-def find_scenes(paths: list[Path]) -> list[SceneData]:
-    """Every scene under the given paths (each a scene, a DTU root, or a folder of scenes)."""
+def find_scenes(paths: list[Path], cam_format: str = "auto") -> list[SceneData]:
+    """Every scene under the given paths (each a scene, a DTU root, or a folder of scenes).
+
+    ``cam_format``: how MVSNet cam.txt depth lines read ('auto', 'mvsnet', 'patchmatchnet').
+    """
     scenes: list[SceneData] = []
     for path in map(Path, paths):
         if not path.is_dir():
             raise PatchreconError(f"training data {path} is not a folder")
-        found = _scenes_at(path)
+        found = _scenes_at(path, cam_format)
         if not found:
-            found = [s for sub in sorted(p for p in path.iterdir() if p.is_dir()) for s in _scenes_at(sub)]
+            subs = sorted(p for p in path.iterdir() if p.is_dir())
+            found = [s for sub in subs for s in _scenes_at(sub, cam_format)]
         if not found:
             raise PatchreconError(f"{path}: no scene found (expected scene.json + images/, cams/ + "
                                   "pair.txt, or Cameras/ + Rectified/)")
@@ -188,14 +222,14 @@ def find_scenes(paths: list[Path]) -> list[SceneData]:
     return scenes
 
 
-def _scenes_at(path: Path) -> list[SceneData]:
+def _scenes_at(path: Path, cam_format: str) -> list[SceneData]:
     kind = _kind(path)
     if kind == "workspace":
         return [read_workspace(path)]
     if kind == "dtu":
-        return read_dtu_training(path)
+        return read_dtu_training(path, cam_format)
     if kind == "mvsnet":
-        return [read_mvsnet_scene(path)]
+        return [read_mvsnet_scene(path, cam_format)]
     return []
 
 
