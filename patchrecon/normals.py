@@ -33,8 +33,9 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray, step: int = 1,
     """Unit normals (H, W, 3) float32, camera frame, facing the camera; 0 where undefined.
 
     Central differences of the back-projected points ``step`` pixels either side (one-sided at the
-    image border). A pixel is undefined when it or a neighbour used has no depth, or when the two
-    neighbours along an axis differ by more than ``max_rel_jump`` × its depth (an occlusion edge).
+    image border). A pixel is undefined when it or a neighbour used has no depth, or when the second
+    difference of inverse depth along an axis exceeds ``max_rel_jump`` × its inverse depth (an
+    occlusion edge).
 
     Example:
         >>> K = np.array([[50., 0, 10], [0, 50, 10], [0, 0, 1]])
@@ -58,10 +59,16 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray, step: int = 1,
 
 
 def _defined(d: np.ndarray, depth: np.ndarray, s: int, max_rel_jump: float) -> np.ndarray:
-    """(H, W) bool: the pixel and its 4 neighbours have depth and no jump across them."""
+    """(H, W) bool: the pixel and its 4 neighbours have depth and no jump across them.
+
+    Inverse depth is affine in the pixel coordinates on a plane, so its second difference is ~0 on
+    smooth surfaces (also at grazing angles) and large across an occlusion edge.
+    """
     h, w = depth.shape
-    r, l_ = d[s:s + h, 2 * s:], d[s:s + h, :w]
-    dn, up = d[2 * s:, s:s + w], d[:h, s:s + w]
-    ok = (depth > 0) & (r > 0) & (l_ > 0) & (dn > 0) & (up > 0)
-    limit = max_rel_jump * depth
-    return ok & (np.abs(r - l_) <= limit) & (np.abs(dn - up) <= limit)
+    inv = np.divide(1.0, d, out=np.zeros_like(d), where=d > 0)
+    c = inv[s:s + h, s:s + w]
+    r, l_ = inv[s:s + h, 2 * s:], inv[s:s + h, :w]
+    dn, up = inv[2 * s:, s:s + w], inv[:h, s:s + w]
+    ok = (c > 0) & (r > 0) & (l_ > 0) & (dn > 0) & (up > 0)
+    limit = max_rel_jump * c
+    return ok & (np.abs(r + l_ - 2 * c) <= limit) & (np.abs(dn + up - 2 * c) <= limit)

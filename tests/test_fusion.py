@@ -1,0 +1,159 @@
+"""Geometric-consistency fusion on exact (analytic) depth maps of a plane and spheres."""
+
+import importlib.util
+import logging
+import os
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from patchrecon import fusion
+from patchrecon.cli import main as cli_main
+from patchrecon.config import FusionConfig
+from patchrecon.errors import PatchreconError
+from patchrecon.io.pfm import read_pfm, write_pfm
+from patchrecon.io.ply import read_ply
+from patchrecon.normals import normals_from_depth
+
+REPO = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("bench_fusion", REPO / "pipelines" / "bench_fusion.py")
+bench = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(bench)
+
+
+@pytest.fixture
+def log_records():
+    """Records of the package logger (it may not propagate to the root logger)."""
+    records = []
+    handler = logging.Handler()
+    handler.emit = records.append
+    logger = logging.getLogger("patchrecon")
+    logger.addHandler(handler)
+    yield records
+    logger.removeHandler(handler)
+
+
+def _plane(tmp_path, **kw):
+    return bench.make_workspace(tmp_path / "ws", 6, 80, 60, arc=40, spheres=(), **kw)
+
+
+def _fuse(ws, **kw):
+    path = fusion.main(FusionConfig(**kw), ws.root, overwrite=True)
+    return read_ply(path), ws.read_summary()["fuse"]
+
+
+def test_exact_plane_is_fused_onto_the_plane(tmp_path):
+    ws = _plane(tmp_path)
+    cloud, info = _fuse(ws, min_consistent_views=2)
+    err = bench.surface_distance(cloud["xyz"], ())
+    assert info["points"] / (6 * 80 * 60) >= 0.9  # observed 0.93
+    assert err.max() < 1e-3 and np.median(err) < 2e-4  # pixel footprint ≈ 0.04
+    assert cloud["normals"][:, 2].min() > 0.99  # world up, toward the cameras
+    expected = bench.texture(cloud["xyz"][None])[0][:, ::-1]  # BGR → RGB
+    assert np.median(np.abs(cloud["colors"].astype(int) - expected).max(1)) <= 2
+    assert info["views_fused"] == 6 and info["views_missing"] == []
+
+
+def test_spheres_points_on_surface_with_outward_normals(tmp_path):
+    ws = bench.make_workspace(tmp_path / "ws", 6, 80, 60, arc=40)
+    cloud, info = _fuse(ws, min_consistent_views=2)
+    err = bench.surface_distance(cloud["xyz"])
+    # Bilinear sampling across occlusion edges leaves a few points within max_depth_error
+    # (observed p90 5e-4, p99 3e-3, max 1.3e-2 at depth ~3).
+    assert np.median(err) < 2e-4 and np.quantile(err, 0.9) < 1e-3 and np.quantile(err, 0.99) < 5e-3
+    cx, cy, cz, r = bench.SPHERES[0]
+    radial = cloud["xyz"] - [cx, cy, cz]
+    on = np.abs(np.linalg.norm(radial, axis=1) - r) < 1e-3
+    assert on.sum() > 300
+    cos = np.sum(cloud["normals"][on] * radial[on], 1) / r
+    assert np.median(cos) > 0.98
+
+
+def test_corrupted_depth_map_loses_its_points(tmp_path):
+    ws = _plane(tmp_path)
+    path = ws.depth_path("view_002")
+    write_pfm(path, read_pfm(path) * 1.03)  # 3 % off: beyond max_depth_error = 1 %
+    _, info = _fuse(ws, min_consistent_views=2)
+    shares = info["kept_share"]
+    assert shares["view_002"] < 0.01
+    assert min(v for k, v in shares.items() if k != "view_002") > 0.75
+
+
+@pytest.mark.parametrize("key,values", [("min_consistent_views", (1, 2, 3, 4, 5)),
+                                        ("max_depth_error", (0.02, 0.01, 0.005, 0.002)),
+                                        ("max_reproj_error", (1.0, 0.1, 0.03, 0.01))])
+def test_stricter_thresholds_keep_fewer_points(tmp_path, key, values):
+    ws = _plane(tmp_path, noise=0.003)
+    counts = [_fuse(ws, **{"min_consistent_views": 2, key: v})[1]["points"] for v in values]
+    assert all(a > b for a, b in zip(counts, counts[1:], strict=False)), counts
+
+
+def test_missing_depth_maps_warn_and_the_rest_is_fused(tmp_path, log_records):
+    ws = _plane(tmp_path)
+    os.remove(ws.depth_path("view_003"))
+    cloud, info = _fuse(ws, min_consistent_views=2)
+    assert info["views_missing"] == ["view_003"] and info["views_fused"] == 5
+    assert "view_003" not in info["kept_share"] and info["points"] > 0.8 * 5 * 80 * 60
+    assert bench.surface_distance(cloud["xyz"], ()).max() < 1e-3
+    warned = [r.getMessage() for r in log_records if r.levelno == logging.WARNING]
+    assert any("missing" in m and "view_003" in m for m in warned)
+    for stem in [f"view_{i:03d}" for i in range(6) if i != 3]:
+        os.remove(ws.depth_path(stem))
+    with pytest.raises(PatchreconError, match="no depth maps"):
+        fusion.main(FusionConfig(), ws.root, overwrite=True)
+
+
+def test_confidence_threshold_is_respected(tmp_path, log_records):
+    ws = _plane(tmp_path)
+    base = _fuse(ws, min_consistent_views=2)[1]["kept_share"]["view_000"]
+    conf = read_pfm(ws.conf_path("view_000"))
+    conf[:, :40] = 0.3  # left half below the threshold
+    write_pfm(ws.conf_path("view_000"), conf)
+    half = _fuse(ws, min_consistent_views=2, conf_threshold=0.5)[1]["kept_share"]
+    assert 0.25 < half["view_000"] <= 0.5 and half["view_000"] < base - 0.3
+    assert _fuse(ws, min_consistent_views=2, conf_threshold=0.2)[1]["kept_share"]["view_000"] == base
+    assert _fuse(ws, min_consistent_views=2, conf_threshold=0.95)[1]["points"] == 0
+    os.remove(ws.conf_path("view_000"))  # missing → confidence 1, said once
+    info = _fuse(ws, min_consistent_views=2)[1]
+    assert info["kept_share"]["view_000"] == base and info["views_without_confidence"] == ["view_000"]
+    warned = [r.getMessage() for r in log_records if "confidence" in r.getMessage()]
+    assert len(warned) == 1 and "view_000" in warned[0]
+
+
+def test_depth_maps_smaller_than_the_images(tmp_path):
+    ws = _plane(tmp_path, depth_scale=0.5)
+    assert read_pfm(ws.depth_path("view_000")).shape == (30, 40)
+    cloud, info = _fuse(ws, min_consistent_views=2)
+    assert info["points"] / (6 * 40 * 30) > 0.85
+    assert bench.surface_distance(cloud["xyz"], ()).max() < 2e-3
+
+
+def test_resume_and_cli(tmp_path):
+    ws = _plane(tmp_path)
+    assert cli_main(["fuse", str(ws.root), "--min-consistent-views", "2", "--max-reproj-error", "1",
+                     "--max-depth-error", "0.01", "--conf-threshold", "0.5"]) == 0
+    info = ws.read_summary()["fuse"]
+    assert info["thresholds"]["min_consistent_views"] == 2 and info["points"] > 20000
+    assert {"seconds", "peak_rss_mb", "kept_share", "views_fused"} <= set(info)
+    stamp = ws.fused_ply.stat().st_mtime_ns
+    assert fusion.main(FusionConfig(), ws.root) == ws.fused_ply  # finished: skipped
+    assert ws.fused_ply.stat().st_mtime_ns == stamp and ws.is_done("fuse")
+    assert cli_main(["fuse", str(tmp_path / "nowhere")]) == 1
+
+
+def test_normals_from_depth_of_a_tilted_plane():
+    K = np.array([[70.0, 0, 39.5], [0, 70, 29.5], [0, 0, 1]])
+    E = bench.look_at(np.array([2.0, 1.0, 2.5]), np.array([0.0, 0.0, 0.0]))
+    depth, _ = bench.render_depth(K, E, 80, 60, ())
+    n = normals_from_depth(depth, K)
+    expected = E[:, :3] @ [0.0, 0.0, 1.0]  # world up in the camera frame: faces the camera
+    cos = n.reshape(-1, 3) @ expected
+    assert cos.min() > 0.99999
+    jump = depth.copy()
+    jump[:, 40:] *= 1.5
+    nj = normals_from_depth(jump, K)
+    assert not nj[:, 39:41].any() and (np.linalg.norm(nj[:, :38], axis=-1) > 0.999).all()
+    hole = depth.copy()
+    hole[10, 10] = 0
+    assert not normals_from_depth(hole, K)[10, 10].any() and not normals_from_depth(hole, K)[10, 11].any()
