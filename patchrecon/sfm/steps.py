@@ -1,0 +1,212 @@
+"""The pycolmap steps of SfM: extraction, matching, mapping, triangulation, undistortion (CPU only).
+
+Each step is one function taking paths and the stage config. pycolmap's own log goes to
+``OUT/logs/pycolmap.*`` (glog); only ``--verbose`` echoes it to the terminal.
+"""
+
+from __future__ import annotations
+
+import logging
+from pathlib import Path
+
+import pycolmap
+
+from ..config import SfMConfig
+from ..errors import PatchreconError
+from ..io.colmap import largest_model
+from ..log import logger
+from .photos import PhotoSet
+from .progress import StageProgress
+
+SPATIAL_MIN_GPS_SHARE = 0.5
+"""'auto' matching picks the spatial matcher for large sets where at least this share has GPS."""
+
+
+def redirect_pycolmap_log(logs_dir: Path) -> None:
+    """Send pycolmap's glog output to ``logs_dir/pycolmap.<date>.<pid>``; terminal only if verbose."""
+    logs_dir.mkdir(parents=True, exist_ok=True)
+    verbose = logger.isEnabledFor(logging.DEBUG)
+    pycolmap.logging.set_log_destination(pycolmap.logging.Level.INFO, str(logs_dir / "pycolmap."))
+    pycolmap.logging.alsologtostderr = verbose
+    pycolmap.logging.logtostderr = False
+    pycolmap.logging.stderrthreshold = 0 if verbose else 3  # 3: FATAL only
+
+
+# -- extraction -------------------------------------------------------------------------------------
+def extraction_options(conf: SfMConfig, known: bool, longest_side: int) -> pycolmap.FeatureExtractionOptions:
+    """SIFT on the CPU for photos up to ``longest_side``; the known-camera path is denser (``known_*``)."""
+    opts = pycolmap.FeatureExtractionOptions()
+    opts.num_threads = conf.num_threads
+    opts.use_gpu = False
+    opts.max_image_size = conf.max_image_size if conf.max_image_size > 0 else -1
+    opts.sift.max_num_features = conf.max_num_features
+    opts.sift.first_octave = first_octave(conf, known, longest_side)
+    if known:
+        opts.sift.peak_threshold = conf.known_peak_threshold
+    return opts
+
+
+def first_octave(conf: SfMConfig, known: bool, longest_side: int) -> int:
+    """The configured first octave, but no upsampling (0) for photos larger than ``upsample_max_size``.
+
+    Example:
+        >>> first_octave(SfMConfig(), False, 640), first_octave(SfMConfig(), False, 3072)
+        (-1, 0)
+    """
+    octave = conf.known_first_octave if known else conf.first_octave
+    size = min(longest_side, conf.max_image_size) if conf.max_image_size > 0 else longest_side
+    return max(octave, 0) if size > conf.upsample_max_size else octave
+
+
+def extract(db: Path, photos: PhotoSet, conf: SfMConfig, progress: StageProgress,
+            known: bool = False) -> None:
+    """SIFT features of every photo into ``db``, in chunks so the progress bar moves per image.
+
+    Photos already in the database (an interrupted run) are skipped by pycolmap itself.
+    """
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = conf.camera_model
+    single = conf.single_camera and not known
+    mode = pycolmap.CameraMode.SINGLE if single else pycolmap.CameraMode.PER_IMAGE
+    if single and len(set(photos.sizes.values())) > 1:
+        raise PatchreconError("--single-camera needs photos of one size; these have "
+                              + ", ".join(f"{w}x{h}" for w, h in sorted(set(photos.sizes.values()))))
+    chunk = max(2, _threads(conf))
+    with progress.task("extracting features", total=len(photos)) as advance:
+        for i in range(0, len(photos), chunk):
+            names = photos.names[i:i + chunk]
+            opts = extraction_options(conf, known, max(max(photos.sizes[n]) for n in names))
+            pycolmap.extract_features(db, photos.root, image_names=names, camera_mode=mode,
+                                      reader_options=reader, extraction_options=opts,
+                                      device=pycolmap.Device.cpu)
+            if single and reader.existing_camera_id < 0:
+                reader.existing_camera_id = _first_camera_id(db)
+            advance(len(names))
+    _check_extracted(db, photos)
+
+
+def _threads(conf: SfMConfig) -> int:
+    import os
+
+    return conf.num_threads if conf.num_threads > 0 else (os.cpu_count() or 1)
+
+
+def _first_camera_id(db: Path) -> int:
+    with pycolmap.Database.open(db) as d:
+        return int(min(c.camera_id for c in d.read_all_cameras()))
+
+
+def _check_extracted(db: Path, photos: PhotoSet) -> None:
+    with pycolmap.Database.open(db) as d:
+        done = {im.name for im in d.read_all_images() if d.num_keypoints_for_image(im.image_id) > 0}
+    missing = [n for n in photos.names if n not in done]
+    if missing:
+        logger.warning(f"no features in {len(missing)} photo(s): {', '.join(missing[:5])}")
+
+
+# -- matching ---------------------------------------------------------------------------------------
+def choose_matcher(conf: SfMConfig, num_images: int, num_gps: int) -> str:
+    """'auto' → exhaustive up to ``exhaustive_max_images``, then spatial with GPS, else sequential.
+
+    Example:
+        >>> choose_matcher(SfMConfig(), 30, 0), choose_matcher(SfMConfig(), 500, 400)
+        ('exhaustive', 'spatial')
+    """
+    if conf.matcher != "auto":
+        if conf.matcher not in MATCHERS:
+            choices = ", ".join(["auto", *MATCHERS])
+            raise PatchreconError(f"unknown matcher '{conf.matcher}' (choose from {choices})")
+        return conf.matcher
+    if num_images <= conf.exhaustive_max_images:
+        return "exhaustive"
+    return "spatial" if num_gps >= SPATIAL_MIN_GPS_SHARE * num_images else "sequential"
+
+
+def _sequential(db: Path, mopts, conf: SfMConfig) -> None:
+    pairing = pycolmap.SequentialPairingOptions()
+    pairing.overlap = conf.sequential_overlap
+    pycolmap.match_sequential(db, matching_options=mopts, pairing_options=pairing, device=pycolmap.Device.cpu)
+
+
+def _exhaustive(db: Path, mopts, conf: SfMConfig) -> None:
+    pycolmap.match_exhaustive(db, matching_options=mopts, device=pycolmap.Device.cpu)
+
+
+def _spatial(db: Path, mopts, conf: SfMConfig) -> None:
+    pycolmap.match_spatial(db, matching_options=mopts, device=pycolmap.Device.cpu)
+
+
+MATCHERS = {"exhaustive": _exhaustive, "sequential": _sequential, "spatial": _spatial}
+
+
+def match(db: Path, conf: SfMConfig, progress: StageProgress, guided: bool = False) -> str:
+    """Match and verify features in ``db``; returns the matcher used."""
+    with pycolmap.Database.open(db) as d:
+        num_images, num_gps = d.num_images(), d.num_pose_priors()
+    name = choose_matcher(conf, num_images, num_gps)
+    mopts = pycolmap.FeatureMatchingOptions()
+    mopts.num_threads = conf.num_threads
+    mopts.use_gpu = False
+    mopts.guided_matching = guided
+    with progress.task(f"matching features ({name})"):
+        MATCHERS[name](db, mopts, conf)
+    return name
+
+
+# -- mapping ----------------------------------------------------------------------------------------
+def _incremental(db: Path, photos: PhotoSet, out_dir: Path, conf: SfMConfig,
+                 progress: StageProgress) -> dict:
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = conf.num_threads
+    opts.random_seed = conf.seed
+    opts.image_names = photos.names
+    with progress.task("registering images (incremental)", total=len(photos)) as advance:
+        return pycolmap.incremental_mapping(db, photos.root, out_dir, options=opts,
+                                            initial_image_pair_callback=lambda: advance(2),
+                                            next_image_callback=lambda: advance(1))
+
+
+def _global(db: Path, photos: PhotoSet, out_dir: Path, conf: SfMConfig, progress: StageProgress) -> dict:
+    opts = pycolmap.GlobalPipelineOptions()
+    opts.num_threads = conf.num_threads
+    opts.random_seed = conf.seed
+    opts.image_names = photos.names
+    opts.mapper.global_positioning.use_gpu = False
+    opts.mapper.bundle_adjustment.ceres.use_gpu = False
+    with progress.task("global mapping (rotation averaging, positioning, bundle adjustment)"):
+        return pycolmap.global_mapping(db, photos.root, out_dir, options=opts)
+
+
+MAPPERS = {"incremental": _incremental, "global": _global}
+
+
+def map_images(db: Path, photos: PhotoSet, out_dir: Path, conf: SfMConfig,
+               progress: StageProgress) -> pycolmap.Reconstruction | None:
+    """Poses and points from the matched ``db``; the largest model, or None when none was built."""
+    if conf.mapper not in MAPPERS:
+        raise PatchreconError(f"unknown mapper '{conf.mapper}' (choose from {', '.join(MAPPERS)})")
+    out_dir.mkdir(parents=True, exist_ok=True)
+    pycolmap.set_random_seed(conf.seed)
+    return largest_model(MAPPERS[conf.mapper](db, photos, out_dir, conf, progress))
+
+
+def triangulate(rec: pycolmap.Reconstruction, db: Path, photos: PhotoSet, out_dir: Path,
+                conf: SfMConfig, progress: StageProgress) -> pycolmap.Reconstruction:
+    """Points from the matches of ``db`` with the poses and intrinsics of ``rec`` held fixed."""
+    opts = pycolmap.IncrementalPipelineOptions()
+    opts.num_threads = conf.num_threads
+    opts.random_seed = conf.seed
+    out_dir.mkdir(parents=True, exist_ok=True)
+    with progress.task("triangulating points (known cameras)"):
+        return pycolmap.triangulate_points(rec, db, photos.root, out_dir, options=opts,
+                                           refine_intrinsics=False)
+
+
+def undistort(model_dir: Path, photos: PhotoSet, names: list[str], out_dir: Path, conf: SfMConfig,
+              progress: StageProgress) -> None:
+    """Undistort the registered photos ``names`` to PINHOLE into ``out_dir/{images,sparse,stereo}``."""
+    uopts = pycolmap.UndistortCameraOptions()
+    uopts.max_image_size = conf.max_image_size if conf.max_image_size > 0 else -1
+    with progress.task("undistorting images"):
+        pycolmap.undistort_images(out_dir, model_dir, photos.root, image_names=names,
+                                  output_type="COLMAP", undistort_options=uopts, num_threads=conf.num_threads)
