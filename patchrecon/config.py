@@ -39,6 +39,17 @@ class SfMConfig:
     """SIFT first octave on the known-camera path (-1 upsamples: more small-scale features)."""
     known_guided_matching: bool = True
     """Guided matching on the known-camera path."""
+    first_octave: int = -1
+    """SIFT first octave for SfM (-1: pycolmap's default, the image is upsampled once; 0: none)."""
+    upsample_max_size: int = 1600
+    """A first octave of -1 (upsampling) is used only for photos whose longest side, after
+    ``max_image_size``, is at most this; larger photos start at octave 0 (4x cheaper, as accurate)."""
+    max_num_features: int = 8192
+    """SIFT features kept per image."""
+    sequential_overlap: int = 10
+    """Sequential matcher: each image is matched with this many following images."""
+    seed: int = 0
+    """Random seed of pycolmap's RANSAC and mapper (repeatable runs)."""
 
 
 @dataclass
