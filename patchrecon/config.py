@@ -70,6 +70,11 @@ class ViewsConfig:
     """Robust percentiles of the camera-z of a view's sparse points."""
     depth_margin: float = 0.2
     """The range is widened by this share of its length on both sides (and clamped above 0)."""
+    min_sources: int = 4
+    """A reference needs this many sources sharing ≥ min_shared_points each, else it is ranked by the
+    geometric fallback score; that fallback also fills every view up to this many sources."""
+    mvsnet_depth_num: int = 192
+    """DEPTH_NUM written into exported cam.txt files and assumed for 2-value MVSNet depth lines."""
 
 
 @dataclass
