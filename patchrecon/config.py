@@ -202,6 +202,12 @@ class MeshConfig:
     """Vertices whose Poisson density is below this quantile are trimmed."""
     crop_to_sparse: bool = True
     """Crop the mesh to the (slightly enlarged) bounding box of the fused points."""
+    crop_margin: float = 0.05
+    """Enlargement of that box (share of its size per side); the box spans the 0.1–99.9 % quantiles."""
+    min_points: int = 100
+    """Fewer fused points than this is an error (nothing to mesh)."""
+    max_points: int = 3_000_000
+    """Larger clouds are subsampled (deterministically) to this many points before Poisson."""
 
 
 @dataclass

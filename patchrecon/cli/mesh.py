@@ -1,0 +1,36 @@
+"""`patchrecon mesh WORKSPACE`: Poisson mesh of fused.ply → mesh.ply."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import typer
+
+from ..config import replace_path
+from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
+
+
+@app.command()
+def mesh(
+    workspace: Path = typer.Argument(..., help="Workspace with fused.ply (from `patchrecon fuse`)."),
+    depth: int = typer.Option(None, "--depth", help="Poisson octree depth (9; 10 for more detail)."),
+    density_quantile: float = typer.Option(None, "--density-quantile",
+                                           help="Trim vertices below this Poisson-density quantile (0.05)."),
+    crop: bool = typer.Option(None, "--crop/--no-crop", help="Crop to the points' enlarged bounding box."),
+    preset: str = PresetOpt,
+    config: Path = ConfigOpt,
+    set_: list[str] = SetOpt,
+    overwrite: bool = OverwriteOpt,
+) -> None:
+    """Screened Poisson surface of WORKSPACE/fused.ply, trimmed and cropped → WORKSPACE/mesh.ply."""
+    from .. import mesh as mesh_stage
+    from ..log import console
+    from ..workspace import Workspace
+
+    conf = build_config(preset, config, set_)
+    for key, value in {"depth": depth, "density_quantile": density_quantile, "crop_to_sparse": crop}.items():
+        if value is not None:
+            replace_path(conf, f"mesh.{key}", value)
+    path = mesh_stage.main(conf.mesh, workspace, overwrite=overwrite)
+    info = Workspace(workspace).read_summary().get("mesh", {})
+    console.print(f"{info.get('vertices', '?')} vertices, {info.get('triangles', '?')} triangles → {path}")
