@@ -56,8 +56,16 @@ def camera_center(cam_from_world: np.ndarray) -> np.ndarray:
 
 
 def rotation_angle_deg(R: np.ndarray) -> float:
-    """Angle of rotation matrix ``R`` in degrees (clipped for round-off)."""
-    return float(np.degrees(np.arccos(np.clip((np.trace(R) - 1.0) / 2.0, -1.0, 1.0))))
+    """Angle of rotation matrix ``R`` in degrees (atan2 form: exact for small angles too).
+
+    Example:
+        >>> round(rotation_angle_deg(np.array([[0., -1, 0], [1, 0, 0], [0, 0, 1]])), 6)
+        90.0
+    """
+    R = np.asarray(R, np.float64)
+    sin = 0.5 * np.linalg.norm([R[2, 1] - R[1, 2], R[0, 2] - R[2, 0], R[1, 0] - R[0, 1]])
+    cos = 0.5 * (np.trace(R) - 1.0)
+    return float(np.degrees(np.arctan2(sin, cos)))
 
 
 def camera_extent(centers: np.ndarray) -> float:
