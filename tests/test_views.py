@@ -219,3 +219,22 @@ def test_stage_errors_are_one_line(tmp_path):
     next((ws / "images").iterdir()).unlink()
     assert cli(["views", str(ws)]) == 1
     assert not (ws / "scene.json").exists()
+
+
+@pytest.mark.realdata
+def test_dino_gt_cameras_without_points_get_ring_neighbours(tmp_path):
+    from tests.conftest import shared_scene
+
+    data = shared_scene("middlebury_dinoSR")
+    (tmp_path / "sparse").symlink_to(data / "gt_colmap")
+    (tmp_path / "images").symlink_to(data / "images")
+    scene = Scene.from_json(main(ViewsConfig(), tmp_path))
+    centers = np.stack([v.center for v in scene.views])
+    for i, v in enumerate(scene.views):
+        assert v.source_kind == "geometric" and v.range_kind == "scene" and len(v.sources) >= 4
+        nearest = np.argsort(np.linalg.norm(centers - centers[i], axis=1))[1:3]
+        assert v.best_source in nearest.tolist()
+        # The dino sits where the optical axes meet, ~0.65 m from every camera.
+        centre = np.mean(scene.meta["bounds"], axis=0)
+        z = (v.R @ centre + v.t)[2]
+        assert v.depth_min < z < v.depth_max and v.depth_max < 2 * v.depth_min
