@@ -75,6 +75,12 @@ class ViewsConfig:
     geometric fallback score; that fallback also fills every view up to this many sources."""
     mvsnet_depth_num: int = 192
     """DEPTH_NUM written into exported cam.txt files and assumed for 2-value MVSNet depth lines."""
+    depth_stretch: float = 0.25
+    """Relative widening: near end × (1 − s), far end × (1 + s) (COLMAP / colmap2mvsnet use 0.25);
+    the wider of this and ``depth_margin`` applies."""
+    range_from_sources: bool = True
+    """Depth range also from the sources' sparse points that project into the view (weak texture:
+    a view's own points cluster on its few textured spots)."""
 
 
 @dataclass

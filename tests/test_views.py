@@ -158,8 +158,7 @@ def test_depth_ranges_contain_true_depths(tmp_path):
                       for p in im.points2D if p.has_point3D()])
         assert v.range_kind == "sparse"
         assert v.depth_min <= z.min() and z.max() <= v.depth_max
-        assert v.depth_max - v.depth_min < 2.0 * (z.max() - z.min())
-        assert 0 < v.depth_min
+        assert 0.6 * z.min() < v.depth_min and v.depth_max < 1.4 * z.max()      # stretch 0.25 + percentiles
 
 
 def test_weak_texture_falls_back_and_every_view_gets_sources():
@@ -179,12 +178,18 @@ def test_one_starved_view_alone_falls_back():
     pts = rng.uniform(-1, 1, (200, 3))
     tracks = [[k for k in range(12) if k != 7] for _ in range(200)]
     tracks[:3] = [list(range(12))] * 3                          # view 7 sees only 3 points
-    scene = select_views(ring_model(points=pts, seen_by=tracks), ViewsConfig())
+    model = ring_model(points=pts, seen_by=tracks)
+    scene = select_views(model, ViewsConfig(range_from_sources=False))
     kinds = [(v.source_kind, v.range_kind) for v in scene.views]
     assert kinds[7] == ("geometric", "scene")
     assert all(k == ("covisibility", "sparse") for i, k in enumerate(kinds) if i != 7)
     assert scene.meta["bounds_kind"] == "points" and len(scene.views[7].sources) >= 4
     assert scene.views[7].depth_min < 5.0 < scene.views[7].depth_max
+    # By default the sources' points inside view 7 give it a range of its own, close to the others'.
+    v7 = select_views(model, ViewsConfig()).views[7]
+    assert (v7.source_kind, v7.range_kind) == ("geometric", "sparse")
+    assert (v7.depth_min, v7.depth_max) == pytest.approx((scene.views[6].depth_min, scene.views[6].depth_max),
+                                                         rel=0.1)
 
 
 def test_two_views_still_get_each_other():

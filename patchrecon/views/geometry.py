@@ -9,37 +9,56 @@ from ..log import logger
 from .covisibility import g_theta
 
 
-def point_depths(cam_from_world: np.ndarray, points: np.ndarray, obs_point: np.ndarray,
-                 obs_image: np.ndarray) -> np.ndarray:
-    """(M,) camera-z of each observed point in its observing view; cam_from_world (N, 3, 4)."""
-    rz = cam_from_world[obs_image, 2, :3]
-    return np.einsum("ij,ij->i", rz, points[obs_point]) + cam_from_world[obs_image, 2, 3]
-
-
-def widen_range(lo: float, hi: float, margin: float) -> tuple[float, float]:
-    """Widen [lo, hi] by ``margin`` of its length (at least 5 % of hi) each side; the near end stays ≥ lo/2.
+def widen_range(lo: float, hi: float, margin: float, stretch: float = 0.0) -> tuple[float, float]:
+    """Widen [lo, hi] by the wider of ``margin`` × its length (at least 5 % of hi) and the relative
+    ``stretch`` (lo·(1 − s), hi·(1 + s)) on each side; the near end stays ≥ lo/2.
 
     Example:
-        >>> widen_range(2.0, 4.0, 0.25)
-        (1.5, 4.5)
+        >>> widen_range(2.0, 4.0, 0.25), widen_range(2.0, 4.0, 0.0, 0.25)
+        ((1.5, 4.5), (1.5, 5.0))
     """
     length = max(hi - lo, 0.05 * hi)
-    return max(lo - margin * length, 0.5 * lo), hi + margin * length
+    near = min(lo - margin * length, lo * (1.0 - stretch))
+    return max(near, 0.5 * lo), max(hi + margin * length, hi * (1.0 + stretch))
 
 
-def sparse_depth_ranges(z: np.ndarray, obs_image: np.ndarray, n: int,
+def view_point_sets(obs_point: np.ndarray, obs_image: np.ndarray, n: int) -> list[np.ndarray]:
+    """Point indices observed by each of the n views (a loop-free split of the incidence)."""
+    order = np.argsort(obs_image, kind="stable")
+    return np.split(obs_point[order], np.cumsum(np.bincount(obs_image, minlength=n))[:-1])
+
+
+def depths_in_view(K: np.ndarray, cam_from_world: np.ndarray, size: np.ndarray, x: np.ndarray) -> np.ndarray:
+    """Camera-z of the world points x (Q, 3) that lie in front of the view and project inside it."""
+    xc = x @ cam_from_world[:, :3].T + cam_from_world[:, 3]
+    z = xc[:, 2]
+    front = z > 1e-12
+    uv = (xc[front] @ K.T)[:, :2] / z[front, None]
+    inside = (uv >= -0.5).all(axis=1) & (uv[:, 0] <= size[0] - 0.5) & (uv[:, 1] <= size[1] - 0.5)
+    return z[front][inside]
+
+
+def sparse_depth_ranges(K: np.ndarray, cam_from_world: np.ndarray, sizes: np.ndarray, points: np.ndarray,
+                        obs_point: np.ndarray, obs_image: np.ndarray, sources: list | None,
                         conf: ViewsConfig) -> tuple[np.ndarray, np.ndarray]:
-    """Per view (n, 2) robust depth range from its own points (NaN when too few) and the point counts."""
-    keep = z > 0
-    z, img = z[keep], obs_image[keep]
-    order = np.argsort(img, kind="stable")
-    counts = np.bincount(img, minlength=n)
-    groups = np.split(z[order], np.cumsum(counts)[:-1])
-    ranges = np.full((n, 2), np.nan)
-    for i, zi in enumerate(groups):
-        if len(zi) >= max(conf.min_points_for_range, 1):
-            lo, hi = np.percentile(zi, conf.depth_percentiles)
-            ranges[i] = widen_range(float(lo), float(hi), conf.depth_margin)
+    """Per view (n, 2) robust depth range (NaN when too few points) and the number of points used.
+
+    The points are the view's own plus, with ``range_from_sources``, those of its ``sources[i]`` that
+    project inside it: under weak texture a view's own points cluster on its few textured spots.
+    K (n, 3, 3), cam_from_world (n, 3, 4), sizes (n, 2), points (P, 3), obs_* (M,).
+    """
+    n = len(cam_from_world)
+    per_view = view_point_sets(obs_point, obs_image, n)
+    ranges, counts = np.full((n, 2), np.nan), np.zeros(n, dtype=np.int64)
+    for i in range(n):
+        idx = per_view[i]
+        if conf.range_from_sources and sources is not None and len(sources[i]):
+            idx = np.unique(np.concatenate([idx, *(per_view[j] for j in sources[i])]))
+        z = depths_in_view(K[i], cam_from_world[i], sizes[i], points[idx])
+        counts[i] = len(z)
+        if len(z) >= max(conf.min_points_for_range, 1):
+            lo, hi = np.percentile(z, conf.depth_percentiles)
+            ranges[i] = widen_range(float(lo), float(hi), conf.depth_margin, conf.depth_stretch)
     return ranges, counts
 
 

@@ -14,7 +14,6 @@ from .geometry import (
     geometric_scores,
     geometric_sources,
     point_bounds,
-    point_depths,
     sparse_depth_ranges,
 )
 from .sparse_model import SparseModel
@@ -75,11 +74,12 @@ def choose_sources(i: int, score: sparse.csr_matrix | None, shared: sparse.csr_m
 def select_views(model: SparseModel, conf: ViewsConfig) -> Scene:
     """Scene with sources, scores, best source and depth range of every view of a sparse model."""
     n = len(model.names)
-    z = point_depths(model.cam_from_world, model.points, model.obs_point, model.obs_image)
-    ranges, _ = sparse_depth_ranges(z, model.obs_image, n, conf)
+    score, shared = covisibility(model.centers, model.points, model.obs_point, model.obs_image, conf)
+    covis_sources = [ranked_row(score, i, conf.num_sources)[0] for i in range(n)]
+    ranges, _ = sparse_depth_ranges(model.K, model.cam_from_world, model.sizes, model.points,
+                                    model.obs_point, model.obs_image, covis_sources, conf)
     bounds, bounds_kind = scene_bounds(model, conf)
     range_kinds = fill_depth_ranges(ranges, model.cam_from_world, bounds)
-    score, shared = covisibility(model.centers, model.points, model.obs_point, model.obs_image, conf)
     views = []
     for i in range(n):
         srcs, scores, kind = choose_sources(i, score, shared, model, ranges, conf)
