@@ -129,6 +129,9 @@ class LossConfig:
 
 @dataclass
 class TrainConfig:
+    smooth_depth_scale: float = 510.0
+    """Smoothness sees depth · this / (depth_max − depth_min): λ4 was tuned on DTU depths in mm (range
+    ≈ 510 mm), so this keeps its meaning in any scene unit. 0: raw depth."""
     epochs: int = 6
     """Passes over the training samples (paper: 6)."""
     lr: float = 1e-3
