@@ -27,7 +27,7 @@ from .errors import PatchreconError
 from .io.pfm import read_pfm
 from .io.ply import PlyWriter
 from .log import console, logger
-from .normals import normals_from_depth, pixel_rays
+from .normals import normals_from_depth
 from .scene import Scene, View
 from .utils import timed
 from .workspace import Workspace
@@ -53,7 +53,8 @@ def relative_pose(E_to: np.ndarray, E_from: np.ndarray) -> tuple[np.ndarray, np.
 def sample_bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """Bilinear samples of a depth map (H, W) at float pixels (N,) u, v (OpenCV centres).
 
-    Returns (values (N,) float32, valid (N,) bool); valid needs all four neighbours inside and > 0.
+    Returns (values (N,) float32, valid (N,) bool); valid needs all four neighbours inside and > 0
+    (NaN coordinates are invalid).
 
     Example:
         >>> img = np.array([[1., 2.], [3., 4.]], np.float32)
@@ -61,48 +62,68 @@ def sample_bilinear(image: np.ndarray, u: np.ndarray, v: np.ndarray) -> tuple[np
         [2.5, 0.0]
     """
     h, w = image.shape
-    inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
-    u = np.where(inside, u, 0)
-    v = np.where(inside, v, 0)
-    x0 = np.minimum(np.floor(u).astype(np.int64), max(w - 2, 0))
-    y0 = np.minimum(np.floor(v).astype(np.int64), max(h - 2, 0))
-    x1, y1 = np.minimum(x0 + 1, w - 1), np.minimum(y0 + 1, h - 1)
-    fx, fy = (u - x0).astype(np.float32), (v - y0).astype(np.float32)
-    a, b, c, d = image[y0, x0], image[y0, x1], image[y1, x0], image[y1, x1]
+    if h < 2 or w < 2:
+        raise ValueError(f"depth map too small for bilinear sampling: {image.shape}")
+    with np.errstate(invalid="ignore"):
+        inside = (u >= 0) & (u <= w - 1) & (v >= 0) & (v <= h - 1)
+    u = np.where(inside, u, np.float32(0)).astype(np.float32, copy=False)
+    v = np.where(inside, v, np.float32(0)).astype(np.float32, copy=False)
+    x0 = np.minimum(u.astype(np.int32), w - 2)  # u ≥ 0: truncation is floor
+    y0 = np.minimum(v.astype(np.int32), h - 2)
+    fx, fy = u - x0.astype(np.float32), v - y0.astype(np.float32)
+    i = y0 * np.int32(w) + x0 if h * w < 2**31 else y0.astype(np.int64) * w + x0
+    flat = image.reshape(-1)
+    a, b = np.take(flat, i), np.take(flat, i + 1)
+    c, d = np.take(flat, i + w), np.take(flat, i + w + 1)
     valid = inside & (a > 0) & (b > 0) & (c > 0) & (d > 0)
-    val = (a * (1 - fx) + b * fx) * (1 - fy) + (c * (1 - fx) + d * fx) * fy
-    return np.where(valid, val, 0).astype(np.float32), valid
+    top = a + fx * (b - a)
+    val = top + fy * (c + fx * (d - c) - top)
+    val[~valid] = 0
+    return val, valid
 
 
-def _project(X: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Camera points (N, 3) → (u (N,), v (N,), z (N,)); u, v = -1 behind the camera."""
-    z = X[:, 2]
-    front = z > 1e-8
-    zs = np.where(front, z, 1.0)
-    u = np.where(front, (K[0, 0] * X[:, 0] + K[0, 1] * X[:, 1]) / zs + K[0, 2], -1.0)
-    v = np.where(front, K[1, 1] * X[:, 1] / zs + K[1, 2], -1.0)
-    return u.astype(np.float32), v.astype(np.float32), z
+def _rigid(R: np.ndarray, t: np.ndarray, P: np.ndarray) -> np.ndarray:
+    """R·P + t for points P (3, N) float32 → (3, N)."""
+    Q = np.asarray(R, np.float32) @ P
+    for k in range(3):
+        Q[k] += np.float32(t[k])
+    return Q
 
 
-def check_source(X_ref: np.ndarray, uv_ref: np.ndarray, depth_src: np.ndarray, K_ref: np.ndarray,
-                 K_src: np.ndarray, src_from_ref: tuple, max_reproj_error: float,
+def _project(P: np.ndarray, K: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Camera points (3, N) → (u (N,), v (N,), 1/z (N,)); NaN for points not in front (z ≤ 1e-8)."""
+    with np.errstate(divide="ignore", invalid="ignore"):
+        inv_z = np.float32(1) / P[2]
+    inv_z[~(P[2] > 1e-8)] = np.nan
+    u = (np.float32(K[0, 0]) * P[0] + np.float32(K[0, 1]) * P[1]) * inv_z + np.float32(K[0, 2])
+    v = np.float32(K[1, 1]) * P[1] * inv_z + np.float32(K[1, 2])
+    return u, v, inv_z
+
+
+def check_source(P_ref: np.ndarray, u_ref: np.ndarray, v_ref: np.ndarray, depth_src: np.ndarray,
+                 K_ref: np.ndarray, K_src: np.ndarray, src_from_ref: tuple, max_reproj_error: float,
                  max_depth_error: float) -> tuple[np.ndarray, np.ndarray]:
     """Round trip reference → source → reference for N reference points.
 
-    X_ref (N, 3) camera points of the reference, uv_ref (N, 2) their pixels, depth_src (Hs, Ws),
-    K at each map's size, src_from_ref (R, t). Returns (consistent (N,) bool, d' (N,) float32).
+    P_ref (3, N) float32 camera points of the reference, u_ref, v_ref (N,) their pixels,
+    depth_src (Hs, Ws), K at each map's size, src_from_ref (R, t).
+    Returns (consistent (N,) bool, d' (N,) float32, 0 where not consistent).
     """
-    R, t = (np.asarray(a, np.float32) for a in src_from_ref)
-    us, vs, _ = _project(X_ref @ R.T + t, K_src)
+    R, t = src_from_ref
+    Q = _rigid(R, t, P_ref)
+    us, vs, inv_z = _project(Q, K_src)
     ds, ok = sample_bilinear(depth_src, us, vs)
-    rays = np.stack([us, vs, np.ones_like(us)], 1) @ np.linalg.inv(K_src).T.astype(np.float32)
-    X_back = ((rays * ds[:, None]) - t) @ R  # R^T (X_src − t), row form
-    ub, vb, d_back = _project(X_back, K_ref)
-    err = np.hypot(ub - uv_ref[:, 0], vb - uv_ref[:, 1])
-    d_ref = X_ref[:, 2]
-    rel = np.abs(d_back - d_ref) / d_ref
-    good = ok & (d_back > 0) & (err < max_reproj_error) & (rel < max_depth_error)
-    return good, np.where(good, d_back, 0).astype(np.float32)
+    Q *= np.nan_to_num(ds * inv_z)  # the source pixel's ray at the sampled depth
+    for k in range(3):
+        Q[k] -= np.float32(t[k])
+    B = np.ascontiguousarray(np.asarray(R, np.float32).T) @ Q  # back in the reference frame
+    with np.errstate(invalid="ignore"):
+        ub, vb, _ = _project(B, K_ref)
+        err2 = (ub - u_ref) ** 2 + (vb - v_ref) ** 2
+        d_back = B[2]
+        good = ok & (err2 < max_reproj_error ** 2) & (np.abs(d_back - P_ref[2]) < max_depth_error * P_ref[2])
+    d_back[~good] = 0
+    return good, d_back
 
 
 def fuse_depths(depth: np.ndarray, K: np.ndarray, sources: list[tuple], conf: FusionConfig,
@@ -113,21 +134,16 @@ def fuse_depths(depth: np.ndarray, K: np.ndarray, sources: list[tuple], conf: Fu
     test (valid depth, confidence passed). Returns (kept (H, W) bool, fused depth (H, W) float32).
     """
     h, w = depth.shape
-    rays = pixel_rays(K, h, w).reshape(-1, 3)
-    flat = depth.reshape(-1)
     kept = np.zeros(h * w, bool)
     fused = np.zeros(h * w, np.float32)
     idx_all = np.flatnonzero(candidates.reshape(-1))
-    K32 = np.asarray(K, np.float32)
     for start in range(0, len(idx_all), CHUNK):
         idx = idx_all[start:start + CHUNK]
-        d = flat[idx]
-        X = rays[idx] * d[:, None]
-        uv = np.stack([idx % w, idx // w], 1).astype(np.float32)
+        u, v, P = _reference_points(depth, K, idx)
         count = np.zeros(len(idx), np.int32)
-        total = d.copy()
+        total = P[2].copy()
         for depth_src, K_src, pose in sources:
-            good, d_back = check_source(X, uv, depth_src, K32, np.asarray(K_src, np.float32), pose,
+            good, d_back = check_source(P, u, v, depth_src, K, K_src, pose,
                                         conf.max_reproj_error, conf.max_depth_error)
             count += good
             total += d_back
@@ -135,6 +151,20 @@ def fuse_depths(depth: np.ndarray, K: np.ndarray, sources: list[tuple], conf: Fu
         kept[idx] = keep
         fused[idx] = np.where(keep, total / (count + 1), 0)
     return kept.reshape(h, w), fused.reshape(h, w)
+
+
+def _reference_points(depth: np.ndarray, K: np.ndarray, idx: np.ndarray) -> tuple:
+    """Pixels u, v (N,) float32 and camera points (3, N) float32 of flat pixel indices idx (N,)."""
+    w = depth.shape[1]
+    u = (idx % w).astype(np.float32)
+    v = (idx // w).astype(np.float32)
+    d = depth.reshape(-1)[idx]
+    Ki = np.linalg.inv(np.asarray(K, np.float64)).astype(np.float32)
+    P = np.empty((3, len(idx)), np.float32)
+    P[0] = (Ki[0, 0] * u + Ki[0, 1] * v + Ki[0, 2]) * d
+    P[1] = (Ki[1, 1] * v + Ki[1, 2]) * d
+    P[2] = d
+    return u, v, P
 
 
 class MapStore:
@@ -209,13 +239,15 @@ def fuse_reference(store: MapStore, i: int, sources: list[int],
 def _points(view: View, K: np.ndarray, depth: np.ndarray, kept: np.ndarray, fused: np.ndarray,
             rgb: np.ndarray, conf: FusionConfig) -> dict:
     """World points, world normals (facing the camera) and colours of the kept pixels."""
-    rays = pixel_rays(K, *depth.shape)[kept]
-    X_cam = rays * fused[kept][:, None]
-    R, t = view.R.astype(np.float32), view.t.astype(np.float32)
-    n_cam = normals_from_depth(depth, K, step=conf.normal_step)[kept]
+    idx = np.flatnonzero(kept.reshape(-1))
+    _, _, P = _reference_points(fused, K, idx)
+    R = view.R.astype(np.float32)
+    world = _rigid(R.T, -R.T @ view.t.astype(np.float32), P)  # R^T (P − t)
+    n_cam = normals_from_depth(depth, K, step=conf.normal_step).reshape(-1, 3)[idx]
     missing = ~np.any(n_cam != 0, axis=1)
-    n_cam[missing] = -rays[missing] / np.linalg.norm(rays[missing], axis=1, keepdims=True)
-    return {"xyz": (X_cam - t) @ R, "normals": n_cam @ R, "colors": rgb[kept]}
+    ray = P[:, missing].T
+    n_cam[missing] = -ray / np.linalg.norm(ray, axis=1, keepdims=True)
+    return {"xyz": world.T, "normals": n_cam @ R, "colors": rgb.reshape(-1, 3)[idx]}
 
 
 def plan_views(scene: Scene, store: MapStore, conf: FusionConfig) -> tuple[dict[int, list[int]], list[str]]:

@@ -17,9 +17,13 @@ def pixel_rays(K: np.ndarray, height: int, width: int) -> np.ndarray:
         >>> pixel_rays(np.array([[2., 0, 1], [0, 2, 1], [0, 0, 1]]), 3, 3)[2, 2].tolist()
         [0.5, 0.5, 1.0]
     """
-    u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
-    pix = np.stack([u, v, np.ones_like(u)], -1)
-    return (pix @ np.linalg.inv(np.asarray(K, np.float64)).T).astype(np.float32)
+    Ki = np.linalg.inv(np.asarray(K, np.float64)).astype(np.float32)
+    u = np.arange(width, dtype=np.float32)[None, :]
+    v = np.arange(height, dtype=np.float32)[:, None]
+    rays = np.empty((height, width, 3), np.float32)
+    for k in range(3):
+        rays[..., k] = Ki[k, 0] * u + Ki[k, 1] * v + Ki[k, 2]
+    return rays
 
 
 def backproject(depth: np.ndarray, K: np.ndarray) -> np.ndarray:
@@ -45,17 +49,22 @@ def normals_from_depth(depth: np.ndarray, K: np.ndarray, step: int = 1,
     """
     depth = np.asarray(depth, np.float32)
     s = max(int(step), 1)
-    P = np.pad(backproject(depth, K), ((s, s), (s, s), (0, 0)), mode="edge")
-    d = np.pad(depth, s, mode="edge")
     h, w = depth.shape
-    right, left = P[s:s + h, 2 * s:], P[s:s + h, :w]
-    down, up = P[2 * s:, s:s + w], P[:h, s:s + w]
-    n = np.cross(down - up, right - left)  # y down × x right = −z: toward the camera
-    norm = np.linalg.norm(n, axis=-1, keepdims=True)
-    n = np.divide(n, norm, out=np.zeros_like(n), where=norm > 0)
-    n *= -np.sign(np.sum(n * P[s:s + h, s:s + w], -1, keepdims=True) + 1e-20)
-    n[~_defined(d, depth, s, max_rel_jump)] = 0
-    return n.astype(np.float32)
+    P = np.pad(backproject(depth, K), ((s, s), (s, s), (0, 0)), mode="edge")
+    dx = P[s:s + h, 2 * s:] - P[s:s + h, :w]  # toward +u (right)
+    dy = P[2 * s:, s:s + w] - P[:h, s:s + w]  # toward +v (down)
+    n = np.empty_like(dx)  # dy × dx: y down × x right = −z, toward the camera
+    n[..., 0] = dy[..., 1] * dx[..., 2] - dy[..., 2] * dx[..., 1]
+    n[..., 1] = dy[..., 2] * dx[..., 0] - dy[..., 0] * dx[..., 2]
+    n[..., 2] = dy[..., 0] * dx[..., 1] - dy[..., 1] * dx[..., 0]
+    norm = np.sqrt(np.sum(n * n, -1))
+    centre = P[s:s + h, s:s + w]
+    facing = np.sum(n * centre, -1)
+    sign = np.where(facing > 0, np.float32(-1), np.float32(1))
+    scale = np.where(norm > 0, sign / np.maximum(norm, 1e-30), 0).astype(np.float32)
+    scale[~_defined(np.pad(depth, s, mode="edge"), depth, s, max_rel_jump)] = 0
+    n *= scale[..., None]
+    return n
 
 
 def _defined(d: np.ndarray, depth: np.ndarray, s: int, max_rel_jump: float) -> np.ndarray:
