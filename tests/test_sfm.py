@@ -1,0 +1,368 @@
+"""SfM front end: synthetic scenes rendered here (ray-cast boxes with a solid noise texture), bad input,
+resuming, known cameras, and real photos (``realdata``)."""
+
+from __future__ import annotations
+
+import hashlib
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pycolmap
+import pytest
+from scipy.ndimage import map_coordinates
+
+from patchrecon import sfm
+from patchrecon.cli import main as cli_main
+from patchrecon.config import SfMConfig
+from patchrecon.errors import PatchreconError
+from patchrecon.evaluation.poses import evaluate_poses
+from patchrecon.io.colmap import match_image_names, poses_by_name, read_model
+from patchrecon.workspace import Workspace
+
+from .conftest import shared_scene
+
+# -- a textured synthetic scene ---------------------------------------------------------------------
+BOXES = np.array([  # (min xyz, max xyz), z up: ground, back wall, three blocks
+    [-3, -3, -0.2, 3, 3, 0.0], [-3, 2.0, 0.0, 3, 2.2, 2.5], [-0.8, -0.6, 0.0, 0.2, 0.4, 1.0],
+    [0.6, 0.2, 0.0, 1.3, 0.9, 0.6], [-2.0, 0.5, 0.0, -1.3, 1.2, 1.5]], dtype=np.float64)
+LO, HI = np.array([-3, -3, -0.2]), np.array([3, 3, 2.5])
+
+
+def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
+    """(3, 4) world→camera of a camera at ``center`` looking at ``target`` (z up, OpenCV axes)."""
+    z = (target - center) / np.linalg.norm(target - center)
+    x = np.cross(z, [0.0, 0.0, 1.0])
+    x /= np.linalg.norm(x)
+    R = np.stack([x, np.cross(z, x), z])
+    return np.hstack([R, (-R @ center)[:, None]])
+
+
+def raycast(origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:
+    """Distance along each ray (N, 3) to the nearest box (inf: no hit)."""
+    inv = 1.0 / np.where(np.abs(dirs) < 1e-12, 1e-12, dirs)
+    best = np.full(len(dirs), np.inf)
+    for b in BOXES:
+        t0, t1 = (b[:3] - origin) * inv, (b[3:] - origin) * inv
+        near, far = np.minimum(t0, t1).max(1), np.maximum(t0, t1).min(1)
+        hit = (far >= near) & (near > 1e-6) & (near < best)
+        best = np.where(hit, near, best)
+    return best
+
+
+def box_surface_distance(X: np.ndarray) -> np.ndarray:
+    """Distance of points (N, 3) to the nearest box surface."""
+    d = []
+    for b in BOXES:
+        q = np.maximum(b[:3] - X, X - b[3:])  # signed distance of a box
+        outside = np.linalg.norm(np.maximum(q, 0), axis=1)
+        d.append(np.abs(outside + np.minimum(q.max(1), 0)))
+    return np.min(d, axis=0)
+
+
+def render(K: np.ndarray, E: np.ndarray, w: int, h: int, grids: list[np.ndarray]) -> np.ndarray:
+    """Grey image (h, w) uint8 of the boxes textured with 3-octave solid value noise."""
+    u, v = np.meshgrid(np.arange(w), np.arange(h))
+    pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], 1)
+    R, t = E[:, :3], E[:, 3]
+    center = -R.T @ t
+    dirs = pix @ np.linalg.inv(K).T @ R
+    dist = raycast(center, dirs)
+    X = center + dirs * np.where(np.isinf(dist), 0, dist)[:, None]
+    uvw = (X - LO) / (HI - LO)
+    val = sum(wt * map_coordinates(g, (uvw * (g.shape[0] - 1)).T, order=1, mode="nearest")
+              for g, wt in zip(grids, (0.3, 0.4, 0.3), strict=True))
+    val = np.where(np.isinf(dist), 0.0, val)
+    return np.clip((val - 0.2) / 0.6 * 255, 0, 255).reshape(h, w).astype(np.uint8)
+
+
+def make_scene(folder: Path, num_views: int = 8, size: tuple[int, int] = (320, 240),
+               odd_size: tuple[int, int] | None = (384, 288)) -> dict[str, dict]:
+    """Render ``num_views`` photos on an arc into ``folder/images``; view 3 gets ``odd_size``.
+
+    Writes the GT cameras as a COLMAP text model (PINHOLE) to ``folder/gt_colmap``; returns
+    name → {"K" (3, 3) OpenCV, "E" (3, 4), "size"}.
+    """
+    rng = np.random.default_rng(0)
+    grids = [rng.random((n, n, n)) for n in (24, 64, 160)]
+    (folder / "images").mkdir(parents=True, exist_ok=True)
+    views = {}
+    for i, a in enumerate(np.radians(np.linspace(-35, 35, num_views))):
+        w, h = odd_size if (odd_size and i == 3) else size
+        f = 280.0 * w / size[0]
+        K = np.array([[f, 0, (w - 1) / 2], [0, f, (h - 1) / 2], [0, 0, 1.0]])
+        E = look_at(np.array([4.5 * np.sin(a), -4.5 * np.cos(a), 2.0]), np.array([0, 0.3, 0.5]))
+        name = f"view{i:02d}.png"
+        cv2.imwrite(str(folder / "images" / name), render(K, E, w, h, grids))
+        views[name] = {"K": K, "E": E, "size": (w, h)}
+    write_gt_model(views, folder / "gt_colmap")
+    return views
+
+
+def write_gt_model(views: dict[str, dict], path: Path, rename=lambda n: n) -> None:
+    """COLMAP text model of the views (PINHOLE, COLMAP pixel centres, no points)."""
+    rec = pycolmap.Reconstruction()
+    for i, (name, v) in enumerate(sorted(views.items()), start=1):
+        K, (w, h) = v["K"], v["size"]
+        params = [K[0, 0], K[1, 1], K[0, 2] + 0.5, K[1, 2] + 0.5]
+        rec.add_camera_with_trivial_rig(pycolmap.Camera(model="PINHOLE", width=w, height=h, params=params,
+                                                        camera_id=i))
+        rec.add_image_with_trivial_frame(pycolmap.Image(name=rename(name), camera_id=i, image_id=i),
+                                         pycolmap.Rigid3d(v["E"]))
+    path.mkdir(parents=True, exist_ok=True)
+    rec.write_text(path)
+
+
+def folder_digest(folder: Path) -> str:
+    h = hashlib.sha1()
+    for p in sorted(folder.iterdir()):
+        h.update(p.name.encode() + p.read_bytes())
+    return h.hexdigest()
+
+
+def fast_conf(**kw) -> SfMConfig:
+    return SfMConfig(num_threads=2, **kw)
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> tuple[Path, dict]:
+    root = tmp_path_factory.mktemp("sfm_scene")
+    views = make_scene(root)
+    (root / "images" / "notes.txt").write_text("not an image")  # ignored
+    return root, views
+
+
+@pytest.fixture(scope="module")
+def sfm_run(scene, tmp_path_factory) -> tuple[Path, str]:
+    root, _ = scene
+    before = folder_digest(root / "images")
+    out = tmp_path_factory.mktemp("sfm_out") / "ws"
+    sfm.main(fast_conf(), root / "images", out)
+    return out, before
+
+
+# -- SfM on the synthetic scene ---------------------------------------------------------------------
+def test_sfm_registers_all_views_with_accurate_poses(scene, sfm_run):
+    root, views = scene
+    out, _ = sfm_run
+    ws = Workspace(out)
+    rec = read_model(ws.sparse)
+    assert rec.num_reg_images() == 8 and rec.num_points3D() > 500
+    assert {c.model_name for c in rec.cameras.values()} == {"PINHOLE"}
+    assert sorted(p.name for p in ws.images.iterdir()) == sorted(views)
+    err = evaluate_poses(poses_by_name(rec), {n: v["E"] for n, v in views.items()})
+    assert err["median_center_error_pct"] < 0.5
+    assert err["median_rotation_error_deg"] < 0.3
+
+
+def test_sfm_workspace_images_match_cameras_and_sizes_differ(sfm_run):
+    ws = Workspace(sfm_run[0])
+    rec = read_model(ws.sparse)
+    sizes = set()
+    for im in rec.images.values():
+        cam = rec.cameras[im.camera_id]
+        h, w = cv2.imread(str(ws.images / im.name), cv2.IMREAD_GRAYSCALE).shape
+        assert (w, h) == (cam.width, cam.height)
+        sizes.add((w, h))
+    assert len(sizes) == 2  # the odd-sized view got its own camera
+
+
+def test_sfm_summary_and_logs(sfm_run):
+    ws = Workspace(sfm_run[0])
+    s = ws.read_summary()["sfm"]
+    assert (s["registered"], s["usable_images"], s["mode"], s["matcher"]) == (8, 8, "sfm", "exhaustive")
+    assert s["points"] > 500 and 0 < s["mean_reproj_error"] < 1.0
+    assert s["seconds"] > 0 and s["peak_rss_mb"] > 0
+    line = sfm.summary_line(s)
+    assert line.startswith("registered 8 of 8 images, ") and " px, " in line
+    assert any(p.name.startswith("pycolmap.") for p in ws.logs.iterdir())
+    assert ws.is_done("sfm") and (ws.stereo / "patch-match.cfg").exists()
+
+
+def test_sfm_leaves_photos_untouched(scene, sfm_run):
+    root, _ = scene
+    assert folder_digest(root / "images") == sfm_run[1]
+
+
+def test_sfm_resume_skips_and_other_inputs_need_overwrite(scene, sfm_run, tmp_path):
+    root, _ = scene
+    out = sfm_run[0]
+    stamp = (Workspace(out).sparse / "points3D.bin").stat().st_mtime_ns
+    sfm.main(fast_conf(), root / "images", out)  # same inputs: skipped
+    assert (Workspace(out).sparse / "points3D.bin").stat().st_mtime_ns == stamp
+    with pytest.raises(PatchreconError, match="--overwrite"):
+        sfm.main(fast_conf(max_image_size=200), root / "images", out)
+
+
+def test_sequential_matcher_and_global_mapper(scene, tmp_path):
+    root, views = scene
+    sfm.main(fast_conf(matcher="sequential", sequential_overlap=3, mapper="global"), root / "images",
+             tmp_path / "ws")
+    s = Workspace(tmp_path / "ws").read_summary()["sfm"]
+    assert (s["matcher"], s["mapper"], s["registered"]) == ("sequential", "global", 8)
+    err = evaluate_poses(poses_by_name(read_model(tmp_path / "ws" / "sparse")),
+                         {n: v["E"] for n, v in views.items()})
+    assert err["median_rotation_error_deg"] < 0.5
+
+
+def test_auto_matcher_choice():
+    from patchrecon.sfm.steps import choose_matcher
+
+    conf = SfMConfig(exhaustive_max_images=10)
+    assert [choose_matcher(conf, n, gps) for n, gps in ((10, 0), (11, 0), (11, 6), (11, 5))] == \
+        ["exhaustive", "sequential", "spatial", "sequential"]
+    with pytest.raises(PatchreconError, match="unknown matcher"):
+        choose_matcher(SfMConfig(matcher="fancy"), 5, 0)
+
+
+def test_sfm_reuses_sparse_model(scene, sfm_run, tmp_path):
+    root, _ = scene
+    out = tmp_path / "reuse"
+    sfm.main(fast_conf(), root / "images", out, sparse=Path(sfm_run[0]) / ".sfm" / "model")
+    s = Workspace(out).read_summary()["sfm"]
+    assert (s["mode"], s["registered"]) == ("sparse", 8)
+    assert not (out / ".sfm" / "database.db").exists()  # no extraction, no matching
+
+
+# -- known cameras ----------------------------------------------------------------------------------
+def test_known_cameras_triangulate_on_the_surfaces(scene, tmp_path):
+    root, views = scene
+    out = tmp_path / "known"
+    sfm.main(fast_conf(), root / "images", out, cameras=root / "gt_colmap")
+    rec = read_model(Workspace(out).sparse)
+    xyz = np.array([p.xyz for p in rec.points3D.values()])
+    assert len(xyz) > 500
+    assert np.median(box_surface_distance(xyz)) < 0.01  # scene is ~6 units wide
+    for name, E in poses_by_name(rec).items():  # poses held fixed
+        np.testing.assert_allclose(E, views[name]["E"], atol=1e-6)
+    assert Workspace(out).read_summary()["sfm"]["mode"] == "known_cameras"
+
+
+def test_model_image_names_match_photos_by_stem(scene, tmp_path):
+    root, views = scene
+    write_gt_model(views, tmp_path / "cams_jpg", rename=lambda n: "photos/" + n.replace(".png", ".JPG"))
+    sfm.main(fast_conf(), root / "images", tmp_path / "out", sparse=tmp_path / "cams_jpg")  # same matching
+    rec = read_model(Workspace(tmp_path / "out").sparse)
+    assert sorted(im.name for im in rec.images.values()) == sorted(views)
+
+
+def test_known_cameras_with_other_names_is_one_line_error(scene, tmp_path):
+    root, views = scene
+    write_gt_model(views, tmp_path / "cams", rename=lambda n: n.replace("view", "other"))
+    with pytest.raises(PatchreconError, match=r"do not match the photos \(0 of 8 match\).*other00.png") as e:
+        sfm.main(fast_conf(), root / "images", tmp_path / "out", cameras=tmp_path / "cams")
+    assert "\n" not in str(e.value) and "view00.png" in str(e.value)
+
+
+def test_match_image_names_levels():
+    mapping = match_image_names(["a.png", "sub/b.png", "C.jpg", "x.png", "x.jpg"],
+                                ["a.png", "b.png", "c.png", "x.tif"])
+    assert mapping == {"a.png": "a.png", "sub/b.png": "b.png", "C.jpg": "c.png"}  # x.* is ambiguous
+
+
+# -- bad input --------------------------------------------------------------------------------------
+def _cli_error(capsys, args: list[str]) -> str:
+    """Run the CLI, expect exit code 1 and output ending with exactly one (unwrapped) error line."""
+    capsys.readouterr()
+    assert cli_main(args) == 1
+    lines = capsys.readouterr().err.strip().splitlines()
+    assert lines[-1].startswith("error: ") and sum("error" in ln for ln in lines) == 1, lines
+    return lines[-1]
+
+
+def test_missing_and_empty_folders(tmp_path, capsys):
+    assert "does not exist" in _cli_error(capsys, ["sfm", str(tmp_path / "nope"), str(tmp_path / "o")])
+    (tmp_path / "empty").mkdir()
+    assert "no images" in _cli_error(capsys, ["sfm", str(tmp_path / "empty"), str(tmp_path / "o")])
+    (tmp_path / "docs").mkdir()
+    (tmp_path / "docs" / "K.txt").write_text("1 0 0")
+    assert "no images" in _cli_error(capsys, ["sfm", str(tmp_path / "docs"), str(tmp_path / "o")])
+
+
+def test_corrupt_images_are_skipped_and_too_few_is_an_error(tmp_path, capsys):
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    rng = np.random.default_rng(1)
+    for i in range(2):
+        cv2.imwrite(str(imgs / f"ok{i}.png"), (rng.random((64, 64)) * 255).astype(np.uint8))
+    (imgs / "broken.jpg").write_bytes(b"\xff\xd8\xff\xe0 not really a jpeg")
+    cv2.imwrite(str(imgs / "cut.jpg"), (rng.random((64, 64)) * 255).astype(np.uint8))
+    data = (imgs / "cut.jpg").read_bytes()
+    (imgs / "cut.jpg").write_bytes(data[:int(0.7 * len(data))])
+    photos = sfm.collect_photos(imgs, min_images=1)
+    assert photos.names == ["ok0.png", "ok1.png"]
+    assert photos.skipped == {"broken.jpg": "unreadable", "cut.jpg": "truncated JPEG"}
+    err = _cli_error(capsys, ["sfm", str(imgs), str(tmp_path / "o")])
+    assert "2 usable image(s)" in err and "at least 3" in err
+
+
+def test_unrelated_photos_register_too_few_and_point_to_cameras(tmp_path, capsys):
+    imgs = tmp_path / "imgs"
+    imgs.mkdir()
+    rng = np.random.default_rng(2)
+    for i in range(3):  # three unrelated noise images: nothing to match
+        noise = cv2.GaussianBlur((rng.random((160, 200)) * 255).astype(np.uint8), (0, 0), 1.5)
+        cv2.imwrite(str(imgs / f"n{i}.png"), noise)
+    err = _cli_error(capsys, ["sfm", str(imgs), str(tmp_path / "o")])
+    assert "registered 0 of 3 images" in err and "--cameras" in err
+
+
+def test_single_camera_needs_one_size(scene, tmp_path):
+    root, _ = scene
+    with pytest.raises(PatchreconError, match="--single-camera needs photos of one size"):
+        sfm.main(fast_conf(single_camera=True), root / "images", tmp_path / "o")
+
+
+def test_output_inside_photos_is_refused_and_foreign_workspace_kept(scene, tmp_path):
+    root, _ = scene
+    with pytest.raises(PatchreconError, match="SfM rewrites"):
+        sfm.main(fast_conf(), root / "images", root)  # OUT/images would be the photos themselves
+    foreign = tmp_path / "foreign"
+    (foreign / "sparse").mkdir(parents=True)
+    (foreign / "sparse" / "keep.txt").write_text("x")
+    with pytest.raises(PatchreconError, match="--overwrite"):
+        sfm.main(fast_conf(), root / "images", foreign)
+    assert (foreign / "sparse" / "keep.txt").exists()
+
+
+def test_cameras_and_sparse_together_is_an_error(scene, tmp_path):
+    root, _ = scene
+    with pytest.raises(PatchreconError, match="not both"):
+        sfm.main(fast_conf(), root / "images", tmp_path / "o", cameras=root / "gt_colmap",
+                 sparse=root / "gt_colmap")
+
+
+# -- real photos ------------------------------------------------------------------------------------
+def _gt_poses(scene_dir: Path) -> dict:
+    return poses_by_name(read_model(scene_dir / "gt_colmap"))
+
+
+@pytest.mark.realdata
+def test_templeSR_registers_most_views(tmp_path):
+    scene_dir = shared_scene("middlebury_templeSR")
+    sfm.main(fast_conf(), scene_dir / "images", tmp_path / "ws")
+    rec = read_model(Workspace(tmp_path / "ws").sparse)
+    assert rec.num_reg_images() >= 12
+    err = evaluate_poses(poses_by_name(rec), _gt_poses(scene_dir))
+    assert err["median_rotation_error_deg"] < 3.0
+
+
+@pytest.mark.realdata
+def test_dinoSR_with_known_cameras_has_enough_points(tmp_path):
+    scene_dir = shared_scene("middlebury_dinoSR")
+    sfm.main(fast_conf(), scene_dir / "images", tmp_path / "ws", cameras=scene_dir / "gt_colmap")
+    s = json.loads((tmp_path / "ws" / "summary.json").read_text())["sfm"]
+    assert s["registered"] == 16 and s["points"] >= 500
+
+
+@pytest.mark.realdata
+@pytest.mark.slow
+def test_fountain_registers_all_with_accurate_poses(tmp_path):
+    scene_dir = shared_scene("strecha_fountain_p11")
+    sfm.main(fast_conf(), scene_dir / "images", tmp_path / "ws")  # K.txt among the photos is ignored
+    rec = read_model(Workspace(tmp_path / "ws").sparse)
+    err = evaluate_poses(poses_by_name(rec), _gt_poses(scene_dir))
+    assert err["registered"] == 11
+    assert err["median_center_error_pct"] <= 0.1
+    assert err["median_rotation_error_deg"] <= 1.0
