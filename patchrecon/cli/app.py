@@ -36,9 +36,14 @@ OverwriteOpt = typer.Option(False, "--overwrite", help="Redo finished outputs in
 def build_config(preset_name: str = "default", config: Path | None = None,
                  sets: list[str] | None = None) -> PipelineConfig:
     """Preset or YAML file, then ``--set key=value`` overrides (values parsed as YAML scalars)."""
+    conf = load_yaml(config) if config else preset(preset_name)
+    return parse_sets(conf, sets)
+
+
+def parse_sets(conf: PipelineConfig, sets: list[str] | None) -> PipelineConfig:
+    """Apply ``key=value`` overrides (values parsed as YAML scalars/lists) to ``conf``."""
     import yaml
 
-    conf = load_yaml(config) if config else preset(preset_name)
     for item in sets or []:
         key, sep, raw = item.partition("=")
         if not sep:
