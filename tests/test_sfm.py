@@ -5,6 +5,7 @@ from __future__ import annotations
 
 import hashlib
 import json
+import shutil
 from pathlib import Path
 
 import cv2
@@ -216,6 +217,30 @@ def test_auto_matcher_choice():
         choose_matcher(SfMConfig(matcher="fancy"), 5, 0)
 
 
+@pytest.mark.parametrize("field,value", [("matcher", "fancy"), ("mapper", "magic"), ("camera_model", "FISH")])
+def test_unknown_names_fail_before_any_work(scene, tmp_path, field, value):
+    root, _ = scene
+    with pytest.raises(PatchreconError, match=f"unknown .*'{value}'"):
+        sfm.main(fast_conf(**{field: value}), root / "images", tmp_path / "o")
+    assert not (tmp_path / "o").exists()
+
+
+def test_interrupted_run_resumes_from_its_database(scene, sfm_run, tmp_path):
+    root, _ = scene
+    out = tmp_path / "ws"
+    shutil.copytree(sfm_run[0], out)
+    ws = Workspace(out)
+    ws.clear_done("sfm")  # as if killed between installing images/ and marking the stage done
+    shutil.rmtree(ws.sparse)
+    db = out / ".sfm" / "database.db"
+    inode = db.stat().st_ino
+    sfm.main(fast_conf(), root / "images", out)
+    assert ws.is_done("sfm") and read_model(ws.sparse).num_reg_images() == 8
+    assert db.stat().st_ino == inode  # the database was kept, not rebuilt
+    logs = sorted(ws.logs.glob("pycolmap.*"), key=lambda p: p.stat().st_mtime)
+    assert "already extracted" in logs[-1].read_text()
+
+
 def test_sfm_reuses_sparse_model(scene, sfm_run, tmp_path):
     root, _ = scene
     out = tmp_path / "reuse"
@@ -324,6 +349,21 @@ def test_output_inside_photos_is_refused_and_foreign_workspace_kept(scene, tmp_p
     with pytest.raises(PatchreconError, match="--overwrite"):
         sfm.main(fast_conf(), root / "images", foreign)
     assert (foreign / "sparse" / "keep.txt").exists()
+
+
+def test_known_cameras_are_rescaled_to_the_photos_or_refused(scene):
+    from patchrecon.sfm.known import fit_cameras_to_photos
+
+    root, views = scene
+    photos = sfm.collect_photos(root / "images")
+    rec = read_model(root / "gt_colmap")
+    cam = rec.cameras[rec.find_image_with_name("view00.png").camera_id]
+    cam.rescale(640, 480)
+    fit_cameras_to_photos(rec, photos)
+    assert (cam.width, cam.height) == (320, 240) and cam.focal_length_x == pytest.approx(280.0)
+    cam.rescale(320, 200)  # other aspect ratio: not these photos' camera
+    with pytest.raises(PatchreconError, match="view00.png is 320x200 but the photo is 320x240"):
+        fit_cameras_to_photos(rec, photos)
 
 
 def test_cameras_and_sparse_together_is_an_error(scene, tmp_path):

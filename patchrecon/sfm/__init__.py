@@ -44,6 +44,7 @@ def main(conf: SfMConfig, images: Path, out: Path, cameras: Path | None = None, 
     """
     if cameras is not None and sparse is not None:
         raise PatchreconError("give either --cameras (known cameras) or --sparse (an SfM result), not both")
+    steps.check_config(conf)
     ws = Workspace(Path(out))
     photos = collect_photos(images)
     check_photos_outside(photos, ws)

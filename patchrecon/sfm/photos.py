@@ -70,14 +70,14 @@ def collect_photos(folder: Path, min_images: int = MIN_IMAGES) -> PhotoSet:
 
 def probe_image(path: Path) -> tuple[tuple[int, int] | None, str]:
     """((width, height), '') for an image pycolmap can read, else (None, reason)."""
-    if path.suffix.lower() in (".jpg", ".jpeg") and not _jpeg_complete(path):
-        return None, "truncated JPEG"
     try:
         bitmap = pycolmap.Bitmap.read(path, False)
     except Exception as e:  # noqa: BLE001 - any reader failure means unreadable
         return None, str(e) or "unreadable"
     if bitmap is None or bitmap.width == 0 or bitmap.height == 0:
         return None, "unreadable"
+    if path.suffix.lower() in (".jpg", ".jpeg") and not _jpeg_complete(path):
+        return None, "truncated JPEG"
     return (int(bitmap.width), int(bitmap.height)), ""
 
 

@@ -90,10 +90,12 @@ def prepare(ws: Workspace, key: dict, overwrite: bool) -> bool:
             return True
         raise PatchreconError(f"{ws.root} holds an SfM result of other inputs (photos, cameras or "
                               "settings differ): rerun with --overwrite to replace it, or choose another OUT")
+    elif read_key(paths) == key:
+        pass  # this run, interrupted: resume (pycolmap skips photos and pairs already in the database)
     elif ws.sparse.exists() or ws.images.exists():
         raise PatchreconError(f"{ws.root} already has images/ or sparse/ from an unfinished or foreign run: "
                               "rerun with --overwrite to replace them, or choose another OUT")
-    elif read_key(paths) not in (None, key):
+    elif paths.root.exists():
         shutil.rmtree(paths.root)  # scratch of an interrupted run with other inputs: nothing finished
     paths.root.mkdir(parents=True, exist_ok=True)
     write_json_atomic(paths.inputs, key)

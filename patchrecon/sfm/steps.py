@@ -32,6 +32,19 @@ def redirect_pycolmap_log(logs_dir: Path) -> None:
     pycolmap.logging.stderrthreshold = 0 if verbose else 3  # 3: FATAL only
 
 
+def check_config(conf: SfMConfig) -> None:
+    """Unknown matcher, mapper or camera model names fail before any work (one line each)."""
+    _choice("matcher", conf.matcher, ["auto", *MATCHERS])
+    _choice("mapper", conf.mapper, list(MAPPERS))
+    models = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
+    _choice("camera model", conf.camera_model, models)
+
+
+def _choice(what: str, value: str, choices: list[str]) -> None:
+    if value not in choices:
+        raise PatchreconError(f"unknown {what} '{value}' (choose from {', '.join(choices)})")
+
+
 # -- extraction -------------------------------------------------------------------------------------
 def extraction_options(conf: SfMConfig, known: bool, longest_side: int) -> pycolmap.FeatureExtractionOptions:
     """SIFT on the CPU for photos up to ``longest_side``; the known-camera path is denser (``known_*``)."""
@@ -113,9 +126,7 @@ def choose_matcher(conf: SfMConfig, num_images: int, num_gps: int) -> str:
         ('exhaustive', 'spatial')
     """
     if conf.matcher != "auto":
-        if conf.matcher not in MATCHERS:
-            choices = ", ".join(["auto", *MATCHERS])
-            raise PatchreconError(f"unknown matcher '{conf.matcher}' (choose from {choices})")
+        _choice("matcher", conf.matcher, ["auto", *MATCHERS])
         return conf.matcher
     if num_images <= conf.exhaustive_max_images:
         return "exhaustive"
@@ -183,8 +194,7 @@ MAPPERS = {"incremental": _incremental, "global": _global}
 def map_images(db: Path, photos: PhotoSet, out_dir: Path, conf: SfMConfig,
                progress: StageProgress) -> pycolmap.Reconstruction | None:
     """Poses and points from the matched ``db``; the largest model, or None when none was built."""
-    if conf.mapper not in MAPPERS:
-        raise PatchreconError(f"unknown mapper '{conf.mapper}' (choose from {', '.join(MAPPERS)})")
+    _choice("mapper", conf.mapper, list(MAPPERS))
     out_dir.mkdir(parents=True, exist_ok=True)
     pycolmap.set_random_seed(conf.seed)
     return largest_model(MAPPERS[conf.mapper](db, photos, out_dir, conf, progress))
