@@ -17,7 +17,6 @@ from ..log import logger
 from ..utils import list_images
 
 MIN_IMAGES = 3
-_JPEG_TAIL = 4096
 
 
 @dataclass
@@ -82,10 +81,24 @@ def probe_image(path: Path) -> tuple[tuple[int, int] | None, str]:
 
 
 def _jpeg_complete(path: Path) -> bool:
-    """A JPEG ends with an end-of-image marker (FF D9), possibly followed by a little trailer."""
-    with open(path, "rb") as f:
-        f.seek(0, 2)
-        size = f.tell()
-        f.seek(max(0, size - _JPEG_TAIL))
-        tail = f.read()
-    return b"\xff\xd9" in tail
+    """False when the main image's scan data has no end-of-image marker (FF D9): a cut-off file.
+
+    Segments before the scan (EXIF with its thumbnail, ...) are skipped by their lengths, so data
+    appended after the image (motion photos) does not count against it. Unparsable headers: True
+    (the decoder already read the file).
+    """
+    data = Path(path).read_bytes()
+    pos = 2
+    while pos + 4 <= len(data):
+        if data[pos] != 0xFF:
+            return True
+        marker = data[pos + 1]
+        if marker == 0xFF:  # fill byte
+            pos += 1
+        elif marker == 0xDA:  # start of scan: entropy-coded data never holds FF D9 before the end
+            return b"\xff\xd9" in data[pos:]
+        elif marker == 0x01 or 0xD0 <= marker <= 0xD7:
+            pos += 2
+        else:
+            pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+    return False
