@@ -200,8 +200,9 @@ class FusionConfig:
     """Minimum network confidence (DTU papers use 0.8–0.9 with well-trained networks)."""
     num_sources: int = 10
     """Source views checked per reference (from scene.json, best first)."""
-    normal_step: int = 2
-    """Point normals from the reference depth map: central differences this many pixels apart."""
+    normal_radius: int = 3
+    """Point normals from the reference depth map: central-difference half-width and σ of the
+    Gaussian averaging of the tangents, in pixels (raw differences of noisy depths are useless)."""
 
 
 @dataclass

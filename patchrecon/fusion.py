@@ -243,7 +243,8 @@ def _points(view: View, K: np.ndarray, depth: np.ndarray, kept: np.ndarray, fuse
     _, _, P = _reference_points(fused, K, idx)
     R = view.R.astype(np.float32)
     world = _rigid(R.T, -R.T @ view.t.astype(np.float32), P)  # R^T (P − t)
-    n_cam = normals_from_depth(depth, K, step=conf.normal_step).reshape(-1, 3)[idx]
+    r = conf.normal_radius
+    n_cam = normals_from_depth(depth, K, step=r, smooth=r).reshape(-1, 3)[idx]
     missing = ~np.any(n_cam != 0, axis=1)
     ray = P[:, missing].T
     n_cam[missing] = -ray / np.linalg.norm(ray, axis=1, keepdims=True)

@@ -137,19 +137,31 @@ def _write_view(ws: Workspace, view: View, depth_scale: float, noise: float, rng
     write_pfm(ws.conf_path(view.stem), np.where(depth > 0, 0.9, 0.0).astype(np.float32))
 
 
+def sample_points(path: Path, max_points: int = 2_000_000) -> np.ndarray:
+    """Every k-th point (at most ``max_points``, (N, 3)) of a patchrecon fused.ply, memory-mapped."""
+    from patchrecon.io.ply import _vertex_dtype
+
+    with open(path, "rb") as f:
+        offset = f.read(4096).index(b"end_header\n") + len(b"end_header\n")
+    data = np.memmap(path, dtype=_vertex_dtype(True, True), mode="r", offset=offset)
+    sub = data[::max(1, len(data) // max_points)]
+    return np.stack([sub["x"], sub["y"], sub["z"]], 1).astype(np.float64)
+
+
 def run_fusion(ws: Path, conf) -> dict:
-    """Fuse ``ws`` in this process; returns seconds, peak RSS, points and the surface error."""
+    """Fuse ``ws`` in this process; returns wall and CPU seconds (the machine may be shared), peak RSS,
+    points and the distance of the points to the analytic surface."""
     from patchrecon import fusion
-    from patchrecon.io.ply import read_ply
     from patchrecon.utils import peak_rss_mb
 
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), time.process_time()
     path = fusion.main(conf, ws, overwrite=True)
-    seconds = time.perf_counter() - t0
+    seconds, cpu = time.perf_counter() - t0, time.process_time() - c0
     rss = peak_rss_mb()
     summary = Workspace(ws).read_summary()["fuse"]
-    err = surface_distance(read_ply(path)["xyz"])
-    return {"seconds": round(seconds, 1), "peak_rss_mb": round(rss, 1), "points": summary["points"],
+    err = surface_distance(sample_points(path))
+    return {"seconds": round(seconds, 1), "cpu_seconds": round(cpu, 1), "peak_rss_mb": round(rss, 1),
+            "points": summary["points"],
             "mean_kept_share": round(float(np.mean(list(summary["kept_share"].values()))), 3),
             "surface_error_median": float(np.median(err)), "surface_error_p99": float(np.quantile(err, 0.99))}
 

@@ -6,19 +6,26 @@ from pathlib import Path
 
 import typer
 
-from ..config import replace_path
+from ..config import FusionConfig, replace_path
 from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
+
+_D = FusionConfig()
 
 
 @app.command()
 def fuse(
     workspace: Path = typer.Argument(..., help="Workspace with scene.json and depth/ maps."),
     min_consistent_views: int = typer.Option(
-        None, "--min-consistent-views", help="N2: sources that must agree (default 4; 3 for completeness)."),
-    max_reproj_error: float = typer.Option(None, "--max-reproj-error", help="Round-trip error, pixels (1)."),
-    max_depth_error: float = typer.Option(None, "--max-depth-error", help="Relative depth error (0.01)."),
-    conf_threshold: float = typer.Option(None, "--conf-threshold", help="Minimum confidence (0.5)."),
-    num_sources: int = typer.Option(None, "--num-sources", help="Sources checked per view (10)."),
+        None, "--min-consistent-views",
+        help=f"N2: sources that must agree ({_D.min_consistent_views}; 3 favours completeness)."),
+    max_reproj_error: float = typer.Option(
+        None, "--max-reproj-error", help=f"Round-trip error in pixels ({_D.max_reproj_error:g})."),
+    max_depth_error: float = typer.Option(
+        None, "--max-depth-error", help=f"Relative depth error ({_D.max_depth_error:g})."),
+    conf_threshold: float = typer.Option(
+        None, "--conf-threshold", help=f"Minimum confidence ({_D.conf_threshold:g})."),
+    num_sources: int = typer.Option(
+        None, "--num-sources", help=f"Sources checked per view ({_D.num_sources})."),
     preset: str = PresetOpt,
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,

@@ -6,16 +6,19 @@ from pathlib import Path
 
 import typer
 
-from ..config import replace_path
+from ..config import MeshConfig, replace_path
 from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
+
+_D = MeshConfig()
 
 
 @app.command()
 def mesh(
     workspace: Path = typer.Argument(..., help="Workspace with fused.ply (from `patchrecon fuse`)."),
-    depth: int = typer.Option(None, "--depth", help="Poisson octree depth (9; 10 for more detail)."),
-    density_quantile: float = typer.Option(None, "--density-quantile",
-                                           help="Trim vertices below this Poisson-density quantile (0.05)."),
+    depth: int = typer.Option(None, "--depth", help=f"Poisson octree depth ({_D.depth}; 10 for detail)."),
+    density_quantile: float = typer.Option(
+        None, "--density-quantile",
+        help=f"Trim vertices below this Poisson-density quantile ({_D.density_quantile:g})."),
     crop: bool = typer.Option(None, "--crop/--no-crop", help="Crop to the points' enlarged bounding box."),
     preset: str = PresetOpt,
     config: Path = ConfigOpt,
