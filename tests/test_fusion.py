@@ -157,3 +157,19 @@ def test_normals_from_depth_of_a_tilted_plane():
     hole = depth.copy()
     hole[10, 10] = 0
     assert not normals_from_depth(hole, K)[10, 10].any() and not normals_from_depth(hole, K)[10, 11].any()
+
+
+def test_averaged_tangents_make_noisy_normals_usable():
+    K = np.array([[300.0, 0, 159.5], [0, 300, 119.5], [0, 0, 1]])
+    E = bench.look_at(np.array([2.0, 1.0, 2.5]), np.array([0.0, 0.0, 0.0]))
+    depth, _ = bench.render_depth(K, E, 320, 240, ())
+    noisy = depth * (1 + 0.003 * np.random.default_rng(0).standard_normal(depth.shape)).astype(np.float32)
+    up = E[:, :3] @ [0.0, 0.0, 1.0]
+
+    def median_error(n):
+        return np.degrees(np.median(np.arccos(np.clip(n.reshape(-1, 3) @ up, -1, 1))))
+
+    raw = median_error(normals_from_depth(noisy, K, step=2))
+    averaged = median_error(normals_from_depth(noisy, K, step=3, smooth=3))
+    assert raw > 10 and averaged < 2, (raw, averaged)  # observed 13° and 0.7°
+    assert median_error(normals_from_depth(depth, K, step=3, smooth=3)) < 0.01  # exact without noise
