@@ -28,6 +28,9 @@ def synth(
     seed: int = typer.Option(0, "--seed", help="Seed: object placement, textures, lighting, noise."),
     jpeg: bool = typer.Option(False, "--jpeg", help="Write JPEG (quality 95) photos instead of PNG."),
     gt_spacing: float = typer.Option(1.0, "--gt-spacing", help="Voxel size (mm) of gt_points.ply."),
+    offset: str = typer.Option(None, "--offset", help="DX,DY,DZ: translate the scene, cameras included "
+                               "(GT points move by exactly this; for metric checks)."),
+    crop: str = typer.Option(None, "--crop", help="X0,Y0,Z0,X1,Y1,Z1: keep only GT points in this box."),
     overwrite: bool = OverwriteOpt,
 ) -> None:
     """Render a synthetic scene (see --help)."""
@@ -35,6 +38,22 @@ def synth(
     from ..synthetic import generate
 
     path = generate(preset, out, seed=seed, num_views=views, width=width, height=height,
-                    image_format="jpg" if jpeg else "png", gt_spacing=gt_spacing, overwrite=overwrite)
+                    image_format="jpg" if jpeg else "png", gt_spacing=gt_spacing,
+                    offset=_floats(offset, 3, "--offset") or (0.0, 0.0, 0.0), crop=_floats(crop, 6, "--crop"),
+                    overwrite=overwrite)
     console.print(f"synthetic scene '{preset}' → {path}  (evaluate with: patchrecon eval CLOUD.ply "
                   f"--gt-points {path / 'gt_points.ply'})", highlight=False)
+
+
+def _floats(text: str | None, n: int, option: str) -> list[float] | None:
+    from ..errors import PatchreconError
+
+    if text is None:
+        return None
+    try:
+        values = [float(x) for x in text.split(",")]
+    except ValueError:
+        values = []
+    if len(values) != n:
+        raise PatchreconError(f"{option} expects {n} comma-separated numbers, got '{text}'")
+    return values

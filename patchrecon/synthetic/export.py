@@ -24,17 +24,19 @@ def dedupe(points: np.ndarray, spacing: float) -> np.ndarray:
         >>> dedupe(np.array([[0.1, 0, 0], [0.2, 0, 0], [1.5, 0, 0]]), 1.0).tolist()
         [0, 2]
     """
-    keys = np.floor(points / spacing).astype(np.int64)
-    keys -= keys.min(axis=0)
-    span = keys.max(axis=0) + 1
-    flat = (keys[:, 0] * span[1] + keys[:, 1]) * span[2] + keys[:, 2]
+    lo = points.min(axis=0)
+    flat = np.zeros(len(points), dtype=np.int64)
+    for c in range(3):  # one coordinate at a time keeps the temporaries small
+        key = np.floor((points[:, c] - lo[c]) / spacing).astype(np.int64)
+        flat = flat * (int(key.max()) + 1) + key
     _, first = np.unique(flat, return_index=True)
     return np.sort(first)
 
 
 def project(points: np.ndarray, K: np.ndarray, cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
     """World points (N, 3) → pixel coordinates (N, 2) (OpenCV centres) and camera z (N,)."""
-    E = cam_from_world
+    E = cam_from_world.astype(points.dtype)
+    K = K.astype(points.dtype)
     x, y, w = points[:, 0], points[:, 1], points[:, 2]
     cam = [E[r, 0] * x + E[r, 1] * y + E[r, 2] * w + E[r, 3] for r in range(3)]
     z = cam[2]
@@ -114,9 +116,11 @@ def write_colmap_text(folder: Path, names: list[str], K: np.ndarray, width: int,
 
 
 def sparse_observations(vis: np.ndarray, uvs: list[np.ndarray], chosen: np.ndarray) -> list[tuple]:
-    """Per view: (indices into ``chosen``, their pixel uv) of the chosen points it sees."""
+    """Per view: (indices into ``chosen``, their pixel uv) of the chosen points it sees.
+
+    vis (N, V) bool over all points; uvs[v] (len(chosen), 2) pixel coordinates of the chosen points."""
     out = []
     for v in range(vis.shape[1]):
         k = np.flatnonzero(vis[chosen, v])
-        out.append((k, uvs[v][chosen[k]]))
+        out.append((k, uvs[v][k]))
     return out

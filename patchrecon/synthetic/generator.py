@@ -17,7 +17,7 @@ from ..log import logger
 from ..scene import Scene, View
 from . import GENERATOR
 from .cameras import LAYOUTS, intrinsics
-from .export import dedupe, sparse_observations, visible_in, write_colmap_text
+from .export import dedupe, project, sparse_observations, visible_in, write_colmap_text
 from .presets import PRESETS, Preset
 from .render import Rendered, flatten, render_view
 from .world import WORLDS
@@ -25,8 +25,13 @@ from .world import WORLDS
 
 def generate(preset: str, out: Path, seed: int = 0, num_views: int = 20, width: int = 640,
              height: int = 480, image_format: str = "png", gt_spacing: float = 1.0, gt_min_views: int = 2,
-             sparse_points: int = 4000, overwrite: bool = False) -> Path:
+             sparse_points: int = 4000, offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
+             crop: tuple[float, ...] | None = None, overwrite: bool = False) -> Path:
     """Render the named preset into ``out`` (see the module docstring) and return ``out``.
+
+    For metric sanity checks: ``offset`` translates the whole scene, cameras included (the photos
+    and depth maps stay identical, the GT points move by exactly ``offset``); ``crop``
+    (x0, y0, z0, x1, y1, z1) keeps only the GT points inside that box (applied after ``offset``).
 
     An existing scene made with the same arguments is kept (skipped) unless ``overwrite``; the folder
     appears whole (written beside it, then renamed), so a killed run leaves no half scene.
@@ -35,7 +40,8 @@ def generate(preset: str, out: Path, seed: int = 0, num_views: int = 20, width: 
     out = Path(out)
     params = {"preset": preset, "seed": seed, "num_views": num_views, "width": width, "height": height,
               "image_format": image_format, "gt_spacing": gt_spacing, "gt_min_views": gt_min_views,
-              "sparse_points": sparse_points}
+              "sparse_points": sparse_points, "offset": [float(v) for v in offset],
+              "crop": None if crop is None else [float(v) for v in crop]}
     if _existing(out, params, overwrite):
         logger.info(f"{out} already holds this synthetic scene: kept (use overwrite to redo)")
         return out
@@ -102,7 +108,8 @@ def _replace_dir(tmp: Path, out: Path, overwrite: bool) -> None:
 def _render_all(spec: Preset, root: Path, params: dict) -> dict:
     """Render every view into ``root`` and write the GT exports; returns the scene meta."""
     seed, n, w, h = params["seed"], params["num_views"], params["width"], params["height"]
-    world = WORLDS[spec.layout](spec.materials, seed)
+    world = WORLDS[spec.world or spec.layout](spec.materials, seed)
+    offset = np.asarray(params["offset"], dtype=np.float64)
     scene, geom = world.raycasting_scene(), flatten(world)
     K, poses = intrinsics(w, h), LAYOUTS[spec.layout](n)
     names = [f"{i:03d}.{params['image_format']}" for i in range(n)]
@@ -115,8 +122,8 @@ def _render_all(spec: Preset, root: Path, params: dict) -> dict:
         parts.append(_cloud_part(r))
         valid = r.depth[r.depth > 0]
         lo, hi = (float(valid.min()), float(valid.max())) if valid.size else (None, None)
-        views.append(View(name=name, width=w, height=h, K=K, cam_from_world=E, depth_min=lo, depth_max=hi,
-                          range_kind="gt"))
+        views.append(View(name=name, width=w, height=h, K=K, cam_from_world=shift_pose(E, offset),
+                          depth_min=lo, depth_max=hi, range_kind="gt"))
     meta = _write_gt(root, spec, params, K, poses, names, depths, parts)
     meta["foreground_share"] = round(float(np.mean([(d > 0).mean() for d in depths])), 4)
     meta["weak_share"] = round(float(np.mean(weak)), 4)
@@ -136,6 +143,13 @@ def _write_view(root: Path, name: str, r: Rendered) -> None:
     cv2.imwrite(str(root / "weak_masks" / f"{stem}.png"), np.where(r.weak, 255, 0).astype(np.uint8))
 
 
+def shift_pose(cam_from_world: np.ndarray, offset: np.ndarray) -> np.ndarray:
+    """The pose of the same camera after the world moved by ``offset``: [R | t − R·offset]."""
+    E = np.array(cam_from_world, dtype=np.float64)
+    E[:, 3] -= E[:, :3] @ offset
+    return E
+
+
 def _cloud_part(r: Rendered) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """Hit points, normals (float32) and their rendered colours (uint8) of one view."""
     colors = r.image.reshape(-1, 3)[r.hits.index]
@@ -146,20 +160,28 @@ def _write_gt(root: Path, spec: Preset, params: dict, K: np.ndarray, poses: list
               names: list[str], depths: list[np.ndarray], parts: list[tuple]) -> dict:
     """gt_points.ply (visible in ≥ gt_min_views views) and the COLMAP text model; returns meta."""
     pts, nrm, col = (np.concatenate(a) for a in zip(*parts, strict=True))
-    keep = dedupe(pts.astype(np.float64), params["gt_spacing"])
+    parts.clear()  # the per-view copies are no longer needed
+    keep = dedupe(pts, params["gt_spacing"])
     pts, nrm, col = pts[keep].astype(np.float64), nrm[keep], col[keep]
-    vis_uv = [visible_in(pts, K, E, d) for E, d in zip(poses, depths, strict=True)]
-    vis = np.stack([v for v, _ in vis_uv], axis=1)
+    pts32 = pts.astype(np.float32)  # visibility in float32: half the memory traffic, ~1e-4 px error
+    vis = np.stack([visible_in(pts32, K, E, d)[0] for E, d in zip(poses, depths, strict=True)], axis=1)
+    del pts32
     seen = vis.sum(1) >= params["gt_min_views"]
-    write_ply(root / "gt_points.ply", pts[seen], nrm[seen], col[seen])
     rng = np.random.default_rng([params["seed"], 300])
     cand = np.flatnonzero(seen)
     chosen = np.sort(rng.choice(cand, size=min(params["sparse_points"], len(cand)), replace=False))
-    obs = sparse_observations(vis, [uv for _, uv in vis_uv], chosen)
-    write_colmap_text(root / "gt_colmap", names, K, params["width"], params["height"], poses, pts[chosen],
-                      col[chosen], obs)
+    obs = sparse_observations(vis, [project(pts[chosen], K, E)[0] for E in poses], chosen)
+    offset = np.asarray(params["offset"], dtype=np.float64)
+    pts = pts + offset
+    write_colmap_text(root / "gt_colmap", names, K, params["width"], params["height"],
+                      [shift_pose(E, offset) for E in poses], pts[chosen], col[chosen], obs)
+    if params["crop"] is not None:
+        lo, hi = np.asarray(params["crop"], dtype=np.float64).reshape(2, 3)
+        seen &= np.all((pts >= lo) & (pts <= hi), axis=1)
+    write_ply(root / "gt_points.ply", pts[seen], nrm[seen], col[seen])
     bounds = [pts[seen].min(0).tolist(), pts[seen].max(0).tolist()] if seen.any() else None
     return {"generator": GENERATOR, "synthetic": params, "preset": params["preset"], "seed": params["seed"],
-            "description": spec.description, "layout": spec.layout, "units": "mm", "bounds": bounds,
+            "description": spec.description, "layout": spec.layout, "world": spec.world or spec.layout,
+            "units": "mm", "bounds": bounds,
             "points": int(len(chosen)), "gt_points": int(seen.sum()),
             "background": "environment at infinity: depth 0, mask 0"}

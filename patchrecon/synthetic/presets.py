@@ -15,7 +15,9 @@ WHITE = (0.82, 0.82, 0.80)
 class Preset:
     description: str
     layout: str = "orbit"
-    """World + camera layout: 'orbit' (object-centric) or 'facade' (forward-facing)."""
+    """Camera layout: 'orbit' (object-centric) or 'facade' (forward-facing)."""
+    world: str = ""
+    """Geometry (world.WORLDS); empty: the world named like the layout."""
     materials: dict[str, Material] = field(default_factory=dict)
     """Material per role (see world.ROLES)."""
     light_motion: float = 0.0
@@ -67,6 +69,8 @@ PRESETS: dict[str, Preset] = {
                       "and objects", layout="facade"),
     "facade_weak": replace(_weak, description="forward-facing cameras, near-uniform white wall and ground",
                            layout="facade"),
+    "plane": replace(_rich, description="one richly textured 1 m × 1 m ground plane and nothing else, orbit "
+                     "cameras (known-answer metric checks, e.g. with --offset / --crop)", world="plane"),
     "hard": replace(_weak, description="weak texture + moving light + exposure changes + highlights + "
                     "noise (σ = 3) all at once", light_motion=25.0, gain_range=(0.7, 1.3), specular=1.0,
                     noise_sigma=3.0),

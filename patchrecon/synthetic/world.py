@@ -144,9 +144,15 @@ def facade_world(materials: dict[str, Material], seed: int) -> World:
     return World(meshes, table)
 
 
+def plane_world(materials: dict[str, Material], seed: int) -> World:
+    """Only the 1 m × 1 m ground plane z = 0 (textured like the orbit table)."""
+    return World([Mesh("ground", *make_quad(-500, 500, -500, 500), materials["ground"])], lattice_table(seed))
+
+
 WORLDS: dict[str, Callable[[dict[str, Material], int], World]] = {
     "orbit": orbit_world,
     "facade": facade_world,
+    "plane": plane_world,
 }
 
 __all__ = ["WORLDS", "World", "Mesh", "Material", "ROLES"]
