@@ -98,6 +98,10 @@ class ModelConfig:
     """CasMVSNet's interval scale multiplying the ratios."""
     reg_channels: int = 8
     """Base channel width of the 3D U-Net regularisers."""
+    cost_chunk_mb: float = 1024.0
+    """Memory (MiB) for one band of rows of a cost volume while it is built (1600×1200 needs bands)."""
+    channels_last: bool = True
+    """Channels-last 2D/3D layouts (what oneDNN's fast CPU convolutions want)."""
 
 
 @dataclass
@@ -126,13 +130,13 @@ class LossConfig:
     """Per-pixel robust selection of the k best sources for the photometric term (0: mean of all)."""
     vgg_weights: str = ""
     """Path of a torchvision-format vgg16 state dict; empty: env PATCHRECON_VGG16, hub cache, HED."""
+    smooth_depth_scale: float = 510.0
+    """Smoothness sees depth · this / (depth_max − depth_min): λ4 was tuned on DTU depths in mm (range
+    ≈ 510 mm), so this keeps its meaning in any scene unit. 0: raw depth."""
 
 
 @dataclass
 class TrainConfig:
-    smooth_depth_scale: float = 510.0
-    """Smoothness sees depth · this / (depth_max − depth_min): λ4 was tuned on DTU depths in mm (range
-    ≈ 510 mm), so this keeps its meaning in any scene unit. 0: raw depth."""
     epochs: int = 6
     """Passes over the training samples (paper: 6)."""
     lr: float = 1e-3
@@ -162,6 +166,12 @@ class TrainConfig:
     """torch threads (0: torch's default)."""
     checkpoint_every: int = 200
     """Write a checkpoint every this many steps (and at the end)."""
+    num_workers: int = 0
+    """DataLoader worker processes (0: load in the main process; samples stay deterministic either way)."""
+    cam_format: str = "auto"
+    """How MVSNet cam.txt depth lines read: 'auto' (detected), 'mvsnet' (MIN INTERVAL) or 'patchmatchnet'."""
+    init_weights: str = ""
+    """Start from this checkpoint's weights (fine-tuning, curricula); empty: random init."""
 
 
 @dataclass
@@ -174,6 +184,16 @@ class SelfSupConfig:
     """Time budget; adaptation stops at whichever of steps / minutes comes first."""
     lr: float = 2e-4
     """Adam learning rate for adaptation."""
+    height: int = 256
+    """Adaptation crop height (multiple of 32)."""
+    width: int = 320
+    """Adaptation crop width (multiple of 32)."""
+    max_image_size: int = 640
+    """Images are resized so their longest side is at most this before cropping."""
+    eval_views: int = 4
+    """Views (evenly spread, centred crops) whose mean loss is reported before and after adapting."""
+    checkpoint_every: int = 25
+    """Steps between progress checkpoints, so an interrupted adaptation continues where it stopped."""
 
 
 @dataclass
