@@ -6,11 +6,13 @@ procedural noise of standard deviation ``amplitude`` around grey 0.5, plus Gauss
 per pixel and channel. ``sweep_accuracy`` evaluates the real loss code's per-pixel cost at each
 hypothesis d_gt·(1 + s), s ∈ [−range, +range], and returns the share of pixels whose cheapest
 hypothesis is within ``tol`` of the truth (chance ≈ 0.125 for 32 planes, ±15 %, 2 %).
+``scene_views`` reads a ``patchrecon.synthetic`` scene instead.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass
+from pathlib import Path
 
 import numpy as np
 import torch
@@ -128,15 +130,45 @@ def sweep_costs(views: dict, m: int, offsets: torch.Tensor, best_k: int = 0,
 
 
 @torch.no_grad()
-def sweep_accuracy(views: dict, m: int, num_planes: int = 32, rel_range: float = 0.15, tol: float = 0.02,
-                   best_k: int = 0, margin: int = 6) -> float:
-    """Share of reference pixels whose minimum-cost hypothesis lies within ``tol`` (relative) of the truth.
-
-    Only pixels ``margin`` px inside the image and valid in every source at every hypothesis count.
-    """
+def sweep_hits(views: dict, m: int, num_planes: int = 32, rel_range: float = 0.15, tol: float = 0.02,
+               best_k: int = 0, margin: int = 6) -> tuple[torch.Tensor, torch.Tensor]:
+    """Per reference pixel: hit (H, W) bool — the cheapest hypothesis is within ``tol`` (relative) of
+    the truth — and region (H, W) bool — ``margin`` px inside the image, a true depth, and valid in every
+    source at every hypothesis (pixels where the costs of all hypotheses are comparable)."""
     offsets = torch.linspace(-rel_range, rel_range, num_planes)
     cost, weight = sweep_costs(views, m, offsets, best_k)
-    region = weight.min(dim=0).values > 0
+    region = (weight.min(dim=0).values > 0) & (views["depth"][0, 0] > 0)
     region[:margin], region[-margin:], region[:, :margin], region[:, -margin:] = False, False, False, False
-    best = offsets[cost.argmin(dim=0)]
-    return float((best.abs() <= tol)[region].float().mean())
+    return offsets[cost.argmin(dim=0)].abs() <= tol, region
+
+
+def sweep_accuracy(views: dict, m: int, **kwargs) -> float:
+    """Share of the region pixels whose minimum-cost hypothesis is within ``tol`` (see ``sweep_hits``)."""
+    hit, region = sweep_hits(views, m, **kwargs)
+    return float(hit[region].float().mean())
+
+
+def scene_views(root: Path, ref: int = 0, num_sources: int = 4) -> tuple[dict, torch.Tensor]:
+    """A ``patchrecon.synthetic`` scene folder as sweep input: view ``ref`` and its ``num_sources``
+    nearest cameras (by centre distance). Returns the batched tensors (as ``PlaneViews.torch``) and
+    the reference's weak-texture mask (H, W) bool."""
+    import cv2
+
+    from ..io.pfm import read_pfm
+    from ..scene import Scene
+
+    root = Path(root)
+    scene = Scene.from_json(root / "scene.json")
+    centers = np.stack([v.center for v in scene.views])
+    order = np.argsort(np.linalg.norm(centers - centers[ref], axis=1))[: num_sources + 1]
+    imgs, depths = [], []
+    for i in order:
+        view = scene.views[i]
+        bgr = cv2.imread(str(root / "images" / view.name), cv2.IMREAD_COLOR)
+        imgs.append(bgr[..., ::-1].transpose(2, 0, 1) / 255.0)
+        depths.append(read_pfm(root / "gt_depth" / f"{view.stem}.pfm"))
+    E = np.stack([scene.views[i].extrinsic for i in order])
+    K = np.stack([scene.views[i].K for i in order])
+    weak = cv2.imread(str(root / "weak_masks" / f"{scene.views[ref].stem}.png"), cv2.IMREAD_GRAYSCALE) > 127
+    views = PlaneViews(np.stack(imgs).astype(np.float32), K, E, np.stack(depths).astype(np.float32))
+    return views.torch(), torch.from_numpy(weak)
