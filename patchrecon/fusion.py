@@ -9,6 +9,7 @@ depth is the mean of d and the agreeing d'. Colour comes from the reference imag
 depth map), the normal from the reference depth map (``patchrecon.normals``, rotated to the world,
 facing the camera; the reversed viewing ray where the depth map gives none).
 
+Intrinsics are PINHOLE matrices (no skew in the second row, last row 0 0 1), OpenCV pixel centres.
 Memory stays bounded: one reference at a time, its sources' depth maps in a small LRU cache, pixels
 in chunks, and the points streamed to disk (``io.ply.PlyWriter``).
 """
@@ -241,14 +242,14 @@ def _points(view: View, K: np.ndarray, depth: np.ndarray, kept: np.ndarray, fuse
     """World points, world normals (facing the camera) and colours of the kept pixels."""
     idx = np.flatnonzero(kept.reshape(-1))
     _, _, P = _reference_points(fused, K, idx)
-    R = view.R.astype(np.float32)
-    world = _rigid(R.T, -R.T @ view.t.astype(np.float32), P)  # R^T (P − t)
+    R = view.R
+    world = R.T @ (P.astype(np.float64) - view.t[:, None])  # float64: scenes far from the origin
     r = conf.normal_radius
     n_cam = normals_from_depth(depth, K, step=r, smooth=r).reshape(-1, 3)[idx]
     missing = ~np.any(n_cam != 0, axis=1)
     ray = P[:, missing].T
     n_cam[missing] = -ray / np.linalg.norm(ray, axis=1, keepdims=True)
-    return {"xyz": world.T, "normals": n_cam @ R, "colors": rgb.reshape(-1, 3)[idx]}
+    return {"xyz": world.T, "normals": n_cam @ R.astype(np.float32), "colors": rgb.reshape(-1, 3)[idx]}
 
 
 def plan_views(scene: Scene, store: MapStore, conf: FusionConfig) -> tuple[dict[int, list[int]], list[str]]:
