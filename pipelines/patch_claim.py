@@ -73,13 +73,15 @@ def main() -> None:
     ap.add_argument("--best-k", type=int, default=0, help="per-pixel best-k sources (0: mean of all 4)")
     ap.add_argument("--synthetic", action="append", default=[], help="also a patchrecon.synthetic preset")
     ap.add_argument("--synthetic-size", type=int, nargs=2, default=[320, 240], metavar=("W", "H"))
+    ap.add_argument("--skip-planes", action="store_true", help="only the synthetic scenes")
     ap.add_argument("--threads", type=int, default=2)
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
     t0 = time.perf_counter()
     print("share of pixels whose minimum-cost hypothesis is within 2 % of the truth "
           "(32 planes, ±15 %, 4 sources; chance ≈ 0.125)\n")
-    plane_table(args.amplitudes, args.noises, args.patch_sizes, args.surfaces, args.size, args.best_k)
+    if not args.skip_planes:
+        plane_table(args.amplitudes, args.noises, args.patch_sizes, args.surfaces, args.size, args.best_k)
     if args.synthetic:
         print()
         synthetic_table(args.synthetic, args.patch_sizes, args.synthetic_size, args.best_k)

@@ -8,7 +8,9 @@ stage's *images*, not its depth (see ``multiscale.py``), so nothing crosses stag
 
 Single-scale backbones (``model_conf.backbone == 'mvsnet'``) use L_SS on their first (native 1/4
 resolution) stage with weight 1. The geometric term needs ``out_best`` and the best-source sample;
-without them it is skipped. The photometric terms apply to the reference depth only.
+without them it is skipped. The photometric terms apply to the reference depth only; ``best_k``
+selects sources for the photometric term (SSIM averages all valid sources). Smoothness weights and
+the geometric term use the same normalised loss images as the photometric terms.
 """
 
 from __future__ import annotations
