@@ -206,6 +206,10 @@ class DepthConfig:
     """'adapted' (the workspace's adapted checkpoint, else 'default'), 'default', 'none' or a path."""
     bf16: bool = True
     """bf16 autocast where supported (verified against fp32 in the model benchmark)."""
+    device: str = "cpu"
+    """'cpu' or 'cuda'."""
+    keep_out_of_range: bool = False
+    """Keep depths outside the view's [depth_min, depth_max] (default: they become 0 = invalid)."""
 
 
 @dataclass

@@ -1,0 +1,230 @@
+"""`patchrecon depth WORKSPACE`: depth and confidence for every view, one view at a time.
+
+Each reference is run with its N1 − 1 best sources (``DepthConfig.num_views`` = N1, the reference
+included; fewer when a view has fewer usable sources), at the workspace image size or the longest side
+``max_image_size``. Images are padded bottom / right to a multiple of 32 (K unchanged) and the outputs
+cropped back. Per view it writes (all atomically, the view is done when all five exist)::
+
+    depth/<stem>.depth.pfm   float32, 0 = invalid        depth/<stem>.conf.pfm   float32 in [0, 1]
+    depth/<stem>.depth.png   preview: 2–98th percentile, TURBO colours, invalid black
+    stereo/depth_maps/<image name>.geometric.bin, stereo/normal_maps/<image name>.geometric.bin  (COLMAP)
+
+Views without a depth range use the scene's (warning); views without a usable source are skipped
+(warning); a rerun skips finished views unless ``overwrite``.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+import torch
+
+from .config import DepthConfig, ModelConfig
+from .data import read_image, resize_scale
+from .errors import PatchreconError
+from .io.colmap_dense import dense_map_name, write_colmap_array
+from .io.pfm import write_pfm
+from .log import console, logger
+from .normals import normals_from_depth
+from .runtime import autocast, bf16_supported, load_weights, setup_device
+from .scene import Scene, View
+from .utils import timed
+from .workspace import Workspace, atomic_path
+
+
+class UnusableView(Exception):
+    """A view that cannot get a depth map (no usable source); skipped with a warning."""
+
+
+@dataclass
+class ViewInputs:
+    """Network inputs of one reference and its sources at the depth-map size."""
+
+    images: torch.Tensor
+    """(1, V, 3, Hp, Wp) in [0, 1], padded to a multiple of 32."""
+    K: torch.Tensor
+    """(1, V, 3, 3) at (h, w) (= at the padded size: padding is bottom / right)."""
+    cam_from_world: torch.Tensor
+    """(1, V, 4, 4)."""
+    depth_range: tuple[float, float]
+    size: tuple[int, int]
+    """(h, w) of the depth map."""
+    K_ref: np.ndarray
+    """(3, 3) float64 intrinsics of the depth map."""
+
+
+def output_paths(ws: Workspace, view: View) -> dict[str, Path]:
+    """Every file the depth stage writes for ``view``."""
+    name = dense_map_name(view.name)
+    return {"depth": ws.depth_path(view.stem), "conf": ws.conf_path(view.stem),
+            "preview": ws.preview_path(view.stem), "colmap_depth": ws.depth_maps / name,
+            "colmap_normal": ws.normal_maps / name}
+
+
+def depth_size(view: View, max_image_size: int) -> tuple[int, int]:
+    """(h, w) of the depth map of ``view``.
+
+    Example:
+        >>> depth_size(View("a", 1600, 1200, np.eye(3), np.zeros((3, 4))), 640)
+        (480, 640)
+    """
+    s = resize_scale(view.width, view.height, max_image_size)
+    return max(1, round(view.height * s)), max(1, round(view.width * s))
+
+
+def scene_range(scene: Scene) -> tuple[float, float] | None:
+    """(min of the views' depth_min, max of their depth_max), or None when no view has a range."""
+    ranges = [(v.depth_min, v.depth_max) for v in scene.views if _valid(v.depth_min, v.depth_max)]
+    return (min(r[0] for r in ranges), max(r[1] for r in ranges)) if ranges else None
+
+
+def _valid(lo, hi) -> bool:
+    return lo is not None and hi is not None and bool(np.isfinite([lo, hi]).all()) and 0 < lo < hi
+
+
+def _load(ws: Workspace, view: View, size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray] | None:
+    """(image (h, w, 3) resized to ``size``, K at ``size``), or None when the file is unreadable."""
+    try:
+        img = read_image(ws.images / view.name)
+    except PatchreconError:
+        return None
+    h, w = size
+    interp = cv2.INTER_AREA if w < img.shape[1] else cv2.INTER_LINEAR
+    if img.shape[:2] != (h, w):
+        img = cv2.resize(img, (w, h), interpolation=interp)
+    return img, view.scaled_K(w, h)
+
+
+def view_inputs(ws: Workspace, scene: Scene, i: int, conf: DepthConfig,
+                fallback: tuple[float, float] | None) -> ViewInputs:
+    """Inputs of reference ``i`` with up to N1 − 1 readable sources (UnusableView when none)."""
+    from .models.modules import pad_to_multiple
+
+    view = scene.views[i]
+    size = depth_size(view, conf.max_image_size)
+    ref = _load(ws, view, size)
+    if ref is None:
+        raise UnusableView(f"{view.name}: image unreadable")
+    group = [(ref, view)]
+    for j in view.sources:
+        if len(group) >= max(2, conf.num_views):
+            break
+        src = _load(ws, scene.views[j], size) if 0 <= j < len(scene.views) and j != i else None
+        if src is not None:
+            group.append((src, scene.views[j]))
+    if len(group) < 2:
+        raise UnusableView(f"{view.name}: no usable source view")
+    rng = (view.depth_min, view.depth_max)
+    if not _valid(*rng):
+        if fallback is None:
+            raise UnusableView(f"{view.name}: no depth range, and no view of the scene has one")
+        logger.warning(f"{view.name}: no depth range of its own; using the scene's {fallback[0]:.4g}–"
+                       f"{fallback[1]:.4g}")
+        rng = fallback
+    images = torch.from_numpy(np.stack([g[0][0] for g in group])).permute(0, 3, 1, 2)[None]
+    images, _ = pad_to_multiple(images.contiguous(), 32)
+    K = torch.from_numpy(np.stack([g[0][1] for g in group])).float()[None]
+    E = torch.from_numpy(np.stack([g[1].extrinsic for g in group])).float()[None]
+    return ViewInputs(images, K, E, (float(rng[0]), float(rng[1])), size, group[0][0][1])
+
+
+@torch.inference_mode()
+def predict(model: torch.nn.Module, inp: ViewInputs, device: torch.device, bf16: bool
+            ) -> tuple[np.ndarray, np.ndarray]:
+    """(depth (h, w), confidence (h, w)) float32 numpy; non-finite values become 0."""
+    lo, hi = (torch.tensor([x], device=device) for x in inp.depth_range)
+    with autocast(device, bf16):
+        out = model(inp.images.to(device), inp.K.to(device), inp.cam_from_world.to(device), lo, hi)
+    h, w = inp.size
+    depth = out["depth"][0, :h, :w].float().cpu().numpy()
+    conf = out["confidence"][0, :h, :w].float().cpu().numpy()
+    depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
+    conf = np.clip(np.nan_to_num(conf, nan=0.0, posinf=0.0, neginf=0.0), 0, 1).astype(np.float32)
+    return depth, conf
+
+
+def colorize(depth: np.ndarray) -> np.ndarray:
+    """(h, w) depth → (h, w, 3) BGR uint8: TURBO over the 2–98th percentile of valid depths, 0 black."""
+    valid = depth > 0
+    out = np.zeros((*depth.shape, 3), np.uint8)
+    if not valid.any():
+        return out
+    lo, hi = np.percentile(depth[valid], [2, 98])
+    t = np.clip((depth - lo) / max(hi - lo, 1e-12), 0, 1)
+    colour = cv2.applyColorMap((t * 255).astype(np.uint8), cv2.COLORMAP_TURBO)
+    out[valid] = colour[valid]
+    return out
+
+
+def write_view(paths: dict[str, Path], depth: np.ndarray, conf: np.ndarray, K: np.ndarray) -> None:
+    """The five outputs of one view (COLMAP maps last: their presence marks the view done)."""
+    write_pfm(paths["depth"], depth)
+    write_pfm(paths["conf"], conf)
+    with atomic_path(paths["preview"]) as tmp:
+        if not cv2.imwrite(str(tmp), colorize(depth)):
+            raise PatchreconError(f"cannot write {paths['preview']}")
+    write_colmap_array(paths["colmap_depth"], depth)
+    write_colmap_array(paths["colmap_normal"], normals_from_depth(depth, K))
+
+
+def main(conf: DepthConfig, model_conf: ModelConfig, ws: Path, overwrite: bool = False) -> Path:
+    """Depth maps of every view of the workspace; returns the ``depth/`` folder."""
+    ws = Workspace(ws)
+    scene = Scene.from_json(ws.scene_json)
+    paths = [output_paths(ws, v) for v in scene.views]
+    todo = [i for i, p in enumerate(paths) if overwrite or not all(x.exists() for x in p.values())]
+    if not todo:
+        logger.info(f"depth maps of all {len(scene)} views exist (--overwrite to redo them)")
+        return ws.depth
+    with timed() as info:
+        result = _run(conf, model_conf, ws, scene, paths, todo)
+    ws.update_summary("depth", {**info, **result})
+    return ws.depth
+
+
+def _run(conf: DepthConfig, model_conf: ModelConfig, ws: Workspace, scene: Scene, paths: list[dict],
+         todo: list[int]) -> dict:
+    from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
+
+    device = setup_device(conf.device)
+    w = load_weights(conf.weights, model_conf, ws.checkpoints)
+    model = w.model.to(device).eval()
+    bf16 = conf.bf16 and bf16_supported(device)
+    fallback, skipped, dropped = scene_range(scene), [], 0
+    logger.info(f"depth for {len(todo)} of {len(scene)} views, N1 = {conf.num_views}, weights {w.source}, "
+                f"bf16 {'on' if bf16 else 'off'}")
+    columns = (TextColumn("[bold]depth"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
+               TextColumn("{task.fields[name]}"))
+    with Progress(*columns, console=console) as bar:
+        task = bar.add_task("depth", total=len(todo), name="")
+        for i in todo:
+            view = scene.views[i]
+            bar.update(task, name=view.name)
+            try:
+                inp = view_inputs(ws, scene, i, conf, fallback)
+            except UnusableView as e:
+                logger.warning(f"skipping {e}")
+                skipped.append(view.name)
+                bar.advance(task)
+                continue
+            depth, confidence = predict(model, inp, device, bf16)
+            dropped += _drop_out_of_range(depth, confidence, inp.depth_range, conf.keep_out_of_range)
+            write_view(paths[i], depth, confidence, inp.K_ref)
+            bar.advance(task)
+    return {"views": len(scene), "computed": len(todo) - len(skipped), "skipped": skipped,
+            "weights": w.source, "num_views": conf.num_views, "out_of_range_pixels": dropped,
+            "notes": [w.note] if w.note else []}
+
+
+def _drop_out_of_range(depth: np.ndarray, conf: np.ndarray, rng: tuple[float, float], keep: bool) -> int:
+    """Zero (in place) depths outside the view's range; returns how many."""
+    tol = 1e-5 * rng[1]  # float32 soft-argmax rounding
+    bad = (depth > 0) & ((depth < rng[0] - tol) | (depth > rng[1] + tol))
+    if keep:
+        return 0
+    depth[bad] = 0
+    conf[bad] = 0
+    return int(bad.sum())

@@ -1,0 +1,121 @@
+"""`patchrecon depth`: outputs per view, ranges, resume, sizes, bad views, bad checkpoints."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import cv2
+import numpy as np
+import pytest
+import torch
+
+from patchrecon import depth as dp
+from patchrecon.config import DepthConfig
+from patchrecon.io.colmap_dense import read_colmap_array
+from patchrecon.io.pfm import read_pfm
+from patchrecon.scene import Scene
+from tests.test_data import make_plane_scene
+from tests.test_train import tiny_conf
+
+torch.set_num_threads(2)
+
+
+def _conf(**kw) -> DepthConfig:
+    conf = DepthConfig(weights="none", bf16=False, num_views=3)
+    for k, v in kw.items():
+        setattr(conf, k, v)
+    return conf
+
+
+@pytest.fixture
+def ws(tmp_path: Path) -> Path:
+    return make_plane_scene(tmp_path / "ws", n_views=4, sources=True)
+
+
+def test_depth_outputs_for_every_view(ws: Path) -> None:
+    model_conf = tiny_conf().model
+    out = dp.main(_conf(), model_conf, ws)
+    assert out == ws / "depth"
+    scene = Scene.from_json(ws / "scene.json")
+    for v in scene.views:
+        d = read_pfm(out / f"{v.stem}.depth.pfm")
+        c = read_pfm(out / f"{v.stem}.conf.pfm")
+        assert d.shape == c.shape == (64, 80)
+        assert np.isfinite(d).all() and (d > 0).mean() > 0.5
+        valid = d[d > 0]
+        assert valid.min() >= v.depth_min * (1 - 1e-5) and valid.max() <= v.depth_max * (1 + 1e-5)
+        assert c.min() >= 0 and c.max() <= 1
+        colmap_depth = read_colmap_array(ws / "stereo/depth_maps" / f"{v.name}.geometric.bin")
+        np.testing.assert_array_equal(colmap_depth, d)
+        n = read_colmap_array(ws / "stereo/normal_maps" / f"{v.name}.geometric.bin")
+        assert n.shape == (64, 80, 3)
+        norms = np.linalg.norm(n, axis=-1)
+        assert np.allclose(norms[norms > 0], 1, atol=1e-4)
+        png = cv2.imread(str(out / f"{v.stem}.depth.png"))
+        assert png.shape == (64, 80, 3) and (png[d == 0] == 0).all()
+    summary = json.loads((ws / "summary.json").read_text())["depth"]
+    assert summary["computed"] == 4 and summary["skipped"] == [] and summary["weights"] == "random init"
+
+
+def test_resume_skips_finished_views_and_redoes_missing(ws: Path) -> None:
+    model_conf = tiny_conf().model
+    dp.main(_conf(), model_conf, ws)
+    scene = Scene.from_json(ws / "scene.json")
+    mtimes = {v.stem: (ws / "depth" / f"{v.stem}.depth.pfm").stat().st_mtime_ns for v in scene.views}
+    (ws / "stereo/normal_maps" / f"{scene.views[2].name}.geometric.bin").unlink()
+    dp.main(_conf(), model_conf, ws)
+    now = {v.stem: (ws / "depth" / f"{v.stem}.depth.pfm").stat().st_mtime_ns for v in scene.views}
+    changed = [s for s in now if now[s] != mtimes[s]]
+    assert changed == [scene.views[2].stem]
+    assert json.loads((ws / "summary.json").read_text())["depth"]["computed"] == 1
+
+
+def test_max_image_size_and_adapted_weights(ws: Path) -> None:
+    from patchrecon.models.registry import build_model, save_checkpoint
+
+    model_conf = tiny_conf().model
+    save_checkpoint(ws / "checkpoints" / "adapted.pt", build_model(model_conf), model_conf, 3)
+    dp.main(_conf(max_image_size=40, weights="adapted"), model_conf, ws)
+    d = read_pfm(ws / "depth" / "000.depth.pfm")
+    assert d.shape == (32, 40)
+    assert json.loads((ws / "summary.json").read_text())["depth"]["weights"].endswith("adapted.pt")
+
+
+def test_view_without_range_or_sources(ws: Path) -> None:
+    scene = Scene.from_json(ws / "scene.json")
+    scene.views[1].depth_min = scene.views[1].depth_max = None
+    scene.views[3].sources = []
+    scene.to_json(ws / "scene.json")
+    dp.main(_conf(), tiny_conf().model, ws)
+    summary = json.loads((ws / "summary.json").read_text())["depth"]
+    assert summary["skipped"] == ["003.png"] and summary["computed"] == 3
+    d = read_pfm(ws / "depth" / "001.depth.pfm")
+    lo, hi = dp.scene_range(scene)
+    assert d[d > 0].min() >= lo * (1 - 1e-5) and d.max() <= hi * (1 + 1e-5)
+    assert not (ws / "depth" / "003.depth.pfm").exists()
+
+
+def test_colorize_clips_and_blacks_out_invalid() -> None:
+    d = np.linspace(1, 2, 100, dtype=np.float32).reshape(10, 10)
+    d[0, 0] = 0
+    img = dp.colorize(d)
+    assert (img[0, 0] == 0).all() and (img[1:] > 0).any(axis=-1).all()
+
+
+def test_corrupt_or_foreign_checkpoint_is_one_line(ws: Path, tmp_path: Path, capsys) -> None:
+    from patchrecon.cli import main
+
+    bad = tmp_path / "broken.pt"
+    bad.write_bytes(b"PK\x03\x04 truncated")
+    assert main(["depth", str(ws), "--weights", str(bad)]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "broken.pt" in err[0]
+    from patchrecon.models.registry import build_model, save_checkpoint
+
+    other = tiny_conf().model
+    other.backbone, other.feature_channels, other.num_depths = "mvsnet", (8,), (8,)
+    save_checkpoint(tmp_path / "mvsnet.pt", build_model(other), other, 0)
+    assert main(["depth", str(ws), "--weights", str(tmp_path / "mvsnet.pt")]) == 1
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and "mvsnet.pt" in err[0] and "casmvsnet" in err[0]
