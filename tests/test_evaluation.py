@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import sys
 from pathlib import Path
 
 import cv2
@@ -275,3 +276,41 @@ def test_cli_eval_depth_and_hull_sections(tmp_path):
     cv2.imwrite(str(tmp_path / "masks2" / "unrelated.png"), np.zeros((4, 4), np.uint8))
     assert cli(["eval", str(tmp_path / "ball.ply"), "--masks", str(tmp_path / "masks2"), "--cameras",
                 str(tmp_path / "scene.json")]) == 1
+
+
+# -- benchmark harness ---------------------------------------------------------------------------------
+def load_benchmark():
+    import importlib.util
+
+    path = Path(__file__).resolve().parents[1] / "pipelines" / "benchmark.py"
+    spec = importlib.util.spec_from_file_location("patchrecon_benchmark", path)
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module  # dataclasses look their module up
+    spec.loader.exec_module(module)
+    return module
+
+
+def test_benchmark_eval_only_rows(tmp_path):
+    bench = load_benchmark()
+    synth = {"num_views": 3, "width": 64, "height": 48}
+    rows = [bench.Row("exact", "synth:plane", "gt_noise", "-", synth=synth, options={"depth_sigma": 0.0}),
+            bench.Row("shifted", "synth:plane", "shift", "-", synth=synth, eval={"tolerances": "0.2,0.5",
+                                                                                  "density": 0}),
+            bench.Row("broken", "synth:plane", "cloud", "-", synth=synth)]
+
+    def shift(row, scene, work):  # a custom runner: the GT moved by 0.3 along the plane normal
+        from patchrecon.io.ply import read_ply
+
+        write_ply(work / "fused.ply", read_ply(scene / "gt_points.ply")["xyz"] + [0, 0, 0.3])
+        return work / "fused.ply"
+
+    md, csv_path = bench.run_benchmark(rows, tmp_path, runners={**bench.RUNNERS, "shift": shift})
+    records = json.loads((tmp_path / "results.json").read_text())
+    assert [r["status"] for r in records][:2] == ["ok", "ok"] and records[2]["status"].startswith("error")
+    assert records[0]["metrics"]["cloud"]["accuracy"] == 0.0
+    assert records[0]["metrics"]["depth"]["abs_rel"] == 0.0
+    assert records[1]["metrics"]["cloud"]["accuracy"] == pytest.approx(0.3, abs=1e-4)
+    assert records[1]["metrics"]["cloud"]["fscore"] == {"0.2": 0.0, "0.5": 1.0}
+    header = csv_path.read_text().splitlines()[0].split(",")
+    assert {"accuracy", "F@0.5", "run_s", "peak_rss_mb", "status"} <= set(header)
+    assert md.read_text().count("\n") == 2 + len(rows)
