@@ -5,8 +5,10 @@ MVSNet-format dataset (``--from-mvsnet``), writes ``scene.json`` and the MVSNet 
 (``cams/<id>_cam.txt``, ``cams/image_names.txt``, ``pair.txt``; id i = ``scene.views[i]``).
 
 - ``covisibility``: score of METHOD.md, sum of G(θ) over shared sparse points, vectorised over tracks.
-- ``geometry``: depth ranges (robust percentiles of the views' own points), scene bounds, and the
-  geometric fallback score (frustum overlap × G(camera angle)) for weakly textured views.
+- ``geometry``: depth ranges (robust percentiles of the camera-z of the view's own sparse points and of
+  its sources' points that project into it, widened by the wider of ``depth_margin`` × length and
+  COLMAP's relative ``depth_stretch``), scene bounds, and the geometric fallback score (frustum
+  overlap × G(camera angle)) for weakly textured views.
 - ``selection``: per view, co-visibility sources unless fewer than ``min_sources`` of them share
   ``min_shared_points`` points, then the fallback; depth range from the scene box when a view has
   fewer than ``min_points_for_range`` points. ``View.source_kind`` / ``range_kind`` say which.
