@@ -15,6 +15,7 @@ import numpy as np
 
 from .config import MeshConfig
 from .errors import PatchreconError
+from .io.ply import read_ply
 from .log import logger
 from .utils import timed
 from .workspace import Workspace, atomic_path
@@ -28,19 +29,25 @@ def _o3d():
 
 
 def load_cloud(path: Path, conf: MeshConfig):
-    """Read a fused cloud as an Open3D PointCloud (subsampled to ``max_points``); errors if too small."""
+    """A fused cloud as an Open3D PointCloud, evenly subsampled to ``max_points``; errors if too small.
+
+    Read with ``io.ply.read_ply`` in chunks: a fused cloud can be larger than the memory open3d's
+    reader would need (72 bytes a point).
+    """
     o3d = _o3d()
     if not Path(path).exists():
         raise PatchreconError(f"{path} not found: run `patchrecon fuse` on this workspace first")
-    pcd = o3d.io.read_point_cloud(str(path))
-    n = len(pcd.points)
-    if n < conf.min_points:
-        raise PatchreconError(f"{path} has {n} points, too few to mesh (need {conf.min_points}); "
-                              "try `patchrecon fuse --min-consistent-views 3 --overwrite`")
-    if n > conf.max_points:
-        keep = np.sort(np.random.default_rng(0).choice(n, conf.max_points, replace=False))
-        pcd = pcd.select_by_index(keep.tolist())
-        logger.info("subsampled %d points to %d for meshing", n, conf.max_points)
+    cloud = read_ply(path, max_points=conf.max_points)
+    if cloud["count"] < conf.min_points:
+        raise PatchreconError(f"{path} has {cloud['count']} points, too few to mesh (need {conf.min_points});"
+                              " try `patchrecon fuse --min-consistent-views 3 --overwrite`")
+    if cloud["count"] > len(cloud["xyz"]):
+        logger.info("subsampled %d points to %d for meshing", cloud["count"], len(cloud["xyz"]))
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(cloud["xyz"]))
+    if cloud["normals"] is not None:
+        pcd.normals = o3d.utility.Vector3dVector(cloud["normals"])
+    if cloud["colors"] is not None:
+        pcd.colors = o3d.utility.Vector3dVector(cloud["colors"] / 255.0)
     return pcd
 
 

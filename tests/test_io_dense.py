@@ -101,3 +101,18 @@ def test_ply_failed_write_leaves_nothing(tmp_path):
                                        b"property float x\nend_header\n")
     with pytest.raises(PatchreconError, match="bad.ply"):
         read_ply(tmp_path / "bad.ply")
+
+
+def test_ply_subsampled_read(tmp_path, monkeypatch):
+    import patchrecon.io.ply as ply
+
+    monkeypatch.setattr(ply, "CHUNK_BYTES", 27 * 64)  # many chunks of 64 vertices
+    xyz, nrm, rgb = _cloud(1000)
+    write_ply(tmp_path / "c.ply", xyz, nrm, rgb)
+    sub = read_ply(tmp_path / "c.ply", max_points=100)
+    keep = np.linspace(0, 999, 100).astype(int)
+    assert sub["count"] == 1000 and sub["xyz"].shape == (100, 3)
+    np.testing.assert_allclose(sub["xyz"], xyz[keep], atol=1e-6)
+    np.testing.assert_array_equal(sub["colors"], rgb[keep])
+    full = read_ply(tmp_path / "c.ply", max_points=5000)
+    np.testing.assert_allclose(full["normals"], nrm, atol=1e-6)

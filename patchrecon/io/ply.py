@@ -19,6 +19,9 @@ import numpy as np
 from ..errors import PatchreconError
 from ..workspace import atomic_path
 
+CHUNK_BYTES = 64 << 20
+"""Binary vertex data is read this many bytes at a time."""
+
 _PLY_TYPES = {
     "char": "i1", "int8": "i1", "uchar": "u1", "uint8": "u1", "short": "i2", "int16": "i2",
     "ushort": "u2", "uint16": "u2", "int": "i4", "int32": "i4", "uint": "u4", "uint32": "u4",
@@ -110,19 +113,25 @@ def write_ply(path: Path, xyz: np.ndarray, normals: np.ndarray | None = None,
         w.append(xyz, normals, colors)
 
 
-def read_ply(path: Path) -> dict:
-    """Read the vertices of a PLY file.
+def read_ply(path: Path, max_points: int | None = None) -> dict:
+    """Read the vertices of a PLY file, optionally only ``max_points`` of them (evenly strided).
 
     Returns ``{"xyz": (N, 3) float64, "normals": (N, 3) float64 or None,
-    "colors": (N, 3) uint8 or None}`` (float colours in [0, 1] are scaled to 0..255).
+    "colors": (N, 3) uint8 or None, "count": vertices in the file}`` (float colours in [0, 1] are
+    scaled to 0..255). Binary files are read in chunks, so a subsample of a cloud larger than the
+    memory costs only the subsample.
     """
     try:
         with open(path, "rb") as f:
             fmt, elements = _read_header(f)
-            vertex = _read_vertices(f, fmt, elements)
+            count = elements[0][1] if elements else 0
+            keep = None
+            if max_points is not None and count > max_points:
+                keep = np.linspace(0, count - 1, max_points).astype(np.int64)
+            vertex = _read_vertices(f, fmt, elements, keep)
     except (OSError, ValueError, UnicodeDecodeError) as e:
         raise PatchreconError(f"cannot read PLY {path}: {e}") from e
-    return _unpack(vertex)
+    return {**_unpack(vertex), "count": count}
 
 
 def _read_header(f) -> tuple[str, list]:
@@ -153,7 +162,8 @@ def _read_header(f) -> tuple[str, list]:
     return fmt, elements
 
 
-def _read_vertices(f, fmt: str, elements: list) -> np.ndarray:
+def _read_vertices(f, fmt: str, elements: list, keep: np.ndarray | None) -> np.ndarray:
+    """The vertex records (all, or the sorted indices ``keep``) as a structured array."""
     if not elements or elements[0][0] != "vertex":
         raise ValueError("the first element is not 'vertex'")
     _, count, props = elements[0]
@@ -162,16 +172,23 @@ def _read_vertices(f, fmt: str, elements: list) -> np.ndarray:
     if fmt == "ascii":
         dtype = np.dtype([(n, t) for n, t in props])
         rows = np.loadtxt(f, dtype=np.float64, max_rows=count, ndmin=2)
-        out = np.empty(count, dtype)
+        out = np.empty(len(rows), dtype)
         for i, n in enumerate(dtype.names):
             out[n] = rows[:, i]
-        return out
+        return out if keep is None else out[keep]
     order = "<" if fmt == "binary_little_endian" else ">"
     dtype = np.dtype([(n, order + t) for n, t in props])
-    data = np.frombuffer(f.read(count * dtype.itemsize), dtype=dtype)
-    if len(data) != count:
-        raise ValueError(f"expected {count} vertices, found {len(data)}")
-    return data
+    parts, chunk = [], max(1, CHUNK_BYTES // dtype.itemsize)
+    for start in range(0, count, chunk):
+        n = min(chunk, count - start)
+        data = np.frombuffer(f.read(n * dtype.itemsize), dtype=dtype)
+        if len(data) != n:
+            raise ValueError(f"expected {count} vertices, found {start + len(data)}")
+        if keep is not None:
+            lo, hi = np.searchsorted(keep, [start, start + n])
+            data = data[keep[lo:hi] - start]
+        parts.append(data.copy() if keep is not None else data)
+    return np.concatenate(parts) if parts else np.empty(0, dtype)
 
 
 def _unpack(v: np.ndarray) -> dict:
