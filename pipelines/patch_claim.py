@@ -55,8 +55,10 @@ def synthetic_table(presets, patch_sizes, size, best_k, refs=(0, 5)) -> list[str
                 views, weak = scene_views(root, ref)
                 hits = [sweep_hits(views, m, best_k=best_k) for m in patch_sizes]
                 for name, sel in (("weak", weak), ("textured", ~weak)):
-                    shares = [float(h[r & sel].float().mean()) for h, r in hits]
                     count = int((hits[0][1] & sel).sum())
+                    if count == 0:
+                        continue
+                    shares = [float(h[r & sel].float().mean()) for h, r in hits]
                     rows.append(f"| {preset} | {ref} | {name} ({count}) | "
                                 + " | ".join(f"{x:.3f}" for x in shares) + " |")
                     print(rows[-1], flush=True)
