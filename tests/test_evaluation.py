@@ -89,11 +89,11 @@ def sequential_reduce(points: np.ndarray, density: float, seed: int) -> np.ndarr
     return np.flatnonzero(keep)
 
 
-@pytest.mark.parametrize("k", [2, 8])
-def test_thinning_equals_dtu_sequential_algorithm(k):
+@pytest.mark.parametrize("seed", [0, 5])
+def test_thinning_equals_dtu_sequential_algorithm(seed):
     pts = np.random.default_rng(3).uniform(0, 2, (2000, 3)) * [1, 1, 0.05]
-    got = reduce_points(pts, 0.1, seed=5, k=k)  # k=2 exercises the ball-query fallback
-    np.testing.assert_array_equal(got, sequential_reduce(pts, 0.1, 5))
+    got = reduce_points(pts, 0.1, seed=seed)
+    np.testing.assert_array_equal(got, sequential_reduce(pts, 0.1, seed))
     d, _ = cKDTree(pts[got]).query(pts[got], k=2)
     assert d[:, 1].min() > 0.1
 

@@ -107,7 +107,23 @@ def dtu_box(obs: ObsMask, max_dist: float) -> np.ndarray:
     return np.stack([obs.bb[0], obs.bb[0] + cells * max_dist])
 
 
-def reduce_points(points: np.ndarray, density: float, seed: int = 0, k: int = 8) -> np.ndarray:
+def spatial_order(points: np.ndarray, cells: int = 128) -> np.ndarray:
+    """A permutation that groups nearby points (sort by coarse voxel): k-d tree queries in this order
+    are several times faster than in random order (cache locality)."""
+    lo = points.min(axis=0)
+    size = max(float((points.max(axis=0) - lo).max()) / cells, 1e-12)
+    key = np.zeros(len(points), dtype=np.int64)
+    for c in range(3):
+        key = key * (cells + 1) + np.minimum((points[:, c] - lo[c]) / size, cells).astype(np.int64)
+    return np.argsort(key, kind="stable")
+
+
+def _tree(points: np.ndarray) -> cKDTree:
+    # unbalanced (sliding midpoint) trees build faster and, on surface-like clouds, answer faster
+    return cKDTree(points, balanced_tree=False, compact_nodes=False)
+
+
+def reduce_points(points: np.ndarray, density: float, seed: int = 0) -> np.ndarray:
     """Indices of a subset in which no two points are within ``density`` (DTU's reducePts_haa).
 
     Points are visited in a random order (``seed``); a visited point that is still present removes
@@ -121,29 +137,12 @@ def reduce_points(points: np.ndarray, density: float, seed: int = 0, k: int = 8)
     n = len(points)
     if density <= 0 or n < 2:
         return np.arange(n)
-    a, b = _close_pairs(points, density, k)
+    order = spatial_order(points)
+    pairs = _tree(points[order]).query_pairs(density, output_type="ndarray")
+    a, b = order[pairs[:, 0]], order[pairs[:, 1]]
     rank = np.empty(n, dtype=np.int64)
     rank[np.random.default_rng(seed).permutation(n)] = np.arange(n)
-    return _greedy_by_rank(n, a, b, rank)
-
-
-def _close_pairs(points: np.ndarray, radius: float, k: int) -> tuple[np.ndarray, np.ndarray]:
-    """Directed pairs (a, b), a ≠ b, |p_a − p_b| ≤ radius, both directions present."""
-    tree = cKDTree(points)
-    bound = np.nextafter(radius, np.inf)
-    dist, nb = tree.query(points, k=k + 1, distance_upper_bound=bound, workers=-1)
-    rows = np.repeat(np.arange(len(points)), k + 1).reshape(-1, k + 1)
-    ok = np.isfinite(dist) & (nb != rows)
-    full = np.flatnonzero(np.isfinite(dist[:, -1]))  # k+1 hits: there may be more neighbours
-    ok[full] = False
-    a, b = [rows[ok]], [nb[ok]]
-    if len(full):
-        lists = tree.query_ball_point(points[full], radius, workers=-1)
-        lens = np.array([len(x) for x in lists])
-        fa, fb = np.repeat(full, lens), np.concatenate(lists).astype(np.int64)
-        a.append(fa[fa != fb])
-        b.append(fb[fa != fb])
-    return np.concatenate(a), np.concatenate(b)
+    return _greedy_by_rank(n, np.concatenate([a, b]), np.concatenate([b, a]), rank)
 
 
 def _greedy_by_rank(n: int, a: np.ndarray, b: np.ndarray, rank: np.ndarray) -> np.ndarray:
@@ -248,8 +247,10 @@ def _distances(src: np.ndarray, dst: np.ndarray, upper: float) -> np.ndarray:
     """Nearest-neighbour distance of every src point to dst; inf beyond ``upper``."""
     if len(src) == 0:
         return np.zeros(0)
-    tree = cKDTree(dst)
-    d, _ = tree.query(src, k=1, distance_upper_bound=np.nextafter(upper, np.inf), workers=-1)
+    tree = _tree(dst[spatial_order(dst)])
+    order = spatial_order(src)
+    d = np.empty(len(src))
+    d[order], _ = tree.query(src[order], k=1, distance_upper_bound=np.nextafter(upper, np.inf), workers=-1)
     return d
 
 
