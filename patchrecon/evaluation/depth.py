@@ -113,6 +113,8 @@ def match_views(pred_dir: Path, gt_dir: Path) -> list[tuple[str, Path, Path]]:
                               f"(e.g. '{next(iter(pred))}' vs '{next(iter(gt))}')")
     if len(common) < len(gt):
         logger.warning(f"{len(gt) - len(common)} of {len(gt)} GT views have no depth map in {pred_dir}")
+    if len(common) < len(pred):
+        logger.warning(f"{len(pred) - len(common)} of {len(pred)} depth maps have no GT in {gt_dir}: ignored")
     return [(s, pred[s], gt[s]) for s in common]
 
 
