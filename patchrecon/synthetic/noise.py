@@ -26,16 +26,16 @@ def value_noise(p: np.ndarray, table: np.ndarray) -> np.ndarray:
         >>> bool(n.min() >= 0 and n.max() <= 1)
         True
     """
-    return _value_noise_t(np.ascontiguousarray(np.asarray(p, dtype=np.float64).T), table)
+    return _value_noise_t(np.ascontiguousarray(np.asarray(p, dtype=np.float32).T), table)
 
 
 def _value_noise_t(pt: np.ndarray, table: np.ndarray) -> np.ndarray:
-    """``value_noise`` on transposed points (3, N): contiguous rows are much faster than columns."""
+    """``value_noise`` on transposed float32 points (3, N): contiguous rows are much faster than columns."""
     size = round(len(table) ** (1 / 3))
     mask = size - 1  # size is a power of two
     cell = np.floor(pt)
-    f = (pt - cell).astype(np.float32)
-    s = f * f * (3.0 - 2.0 * f)
+    f = pt - cell
+    s = f * f * (np.float32(3.0) - np.float32(2.0) * f)
     i = cell.astype(np.int64)
     out = np.zeros(pt.shape[1], dtype=np.float32)
     for dx in (0, 1):
@@ -47,7 +47,7 @@ def _value_noise_t(pt: np.ndarray, table: np.ndarray) -> np.ndarray:
             for dz in (0, 1):
                 wz = s[2] if dz else 1.0 - s[2]
                 out += wxy * wz * table[ixy + ((i[2] + dz) & mask)]
-    return out.astype(np.float64)
+    return out
 
 
 def fbm(p: np.ndarray, table: np.ndarray, frequency: float, octaves: int = 4) -> np.ndarray:
@@ -55,15 +55,16 @@ def fbm(p: np.ndarray, table: np.ndarray, frequency: float, octaves: int = 4) ->
 
     ``frequency`` is in cycles per scene unit for the first octave.
     """
-    q = np.asarray(p, dtype=np.float64).T * frequency  # (3, N)
-    total, norm, weight = np.zeros(q.shape[1]), 0.0, 1.0
+    q = (np.asarray(p, dtype=np.float64).T * frequency).astype(np.float32)  # (3, N)
+    rot = _ROT.astype(np.float32)
+    total, norm, weight = np.zeros(q.shape[1], dtype=np.float32), 0.0, 1.0
     for k in range(octaves):
-        q = _ROT @ q
-        total += weight * _value_noise_t(q + 17.0 * k, table)
+        q = rot @ q
+        total += np.float32(weight) * _value_noise_t(q + np.float32(17.0 * k), table)
         norm += weight
         weight *= 0.5
-        q = q * 2.0
-    return total / norm
+        q = q * np.float32(2.0)
+    return (total / np.float32(norm)).astype(np.float64)
 
 
 def _contrast(n: np.ndarray, gain: float) -> np.ndarray:

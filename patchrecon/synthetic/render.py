@@ -34,6 +34,8 @@ class Geometry:
     """(T, 3, 3) float64 triangle corners."""
     normals: np.ndarray
     """(T, 3, 3) float64 per-corner shading normals (face normal for flat meshes)."""
+    planes: np.ndarray
+    """(T, 4) float64 unit face normal n and offset n·v0 of every triangle's plane."""
     offsets: np.ndarray
     """(G,) int64 index of each mesh's first triangle."""
 
@@ -52,7 +54,11 @@ def flatten(world: World) -> Geometry:
         normals.append(nrm)
         offsets.append(n)
         n += len(c)
-    return Geometry(np.concatenate(corners), np.concatenate(normals), np.array(offsets, dtype=np.int64))
+    corners = np.concatenate(corners)
+    n = np.cross(corners[:, 1] - corners[:, 0], corners[:, 2] - corners[:, 0])
+    n /= np.linalg.norm(n, axis=1, keepdims=True)
+    planes = np.c_[n, np.einsum("ij,ij->i", n, corners[:, 0])]
+    return Geometry(corners, np.concatenate(normals), planes, np.array(offsets, dtype=np.int64))
 
 
 @dataclass
@@ -82,7 +88,7 @@ def pixel_rays(K: np.ndarray, cam_from_world: np.ndarray, width: int, height: in
     u, v = np.meshgrid(np.arange(width, dtype=np.float64), np.arange(height, dtype=np.float64))
     pix = np.stack([u.ravel(), v.ravel(), np.ones(u.size)], axis=1)
     # (M @ X.T).T: a 3x3 times (3, N) product is far faster than (N, 3) @ (3, 3) in BLAS.
-    return -R.T @ t, (R.T @ np.linalg.inv(K) @ pix.T).T
+    return -R.T @ t, np.ascontiguousarray((R.T @ np.linalg.inv(K) @ pix.T).T)
 
 
 def intersect(scene: o3d.t.geometry.RaycastingScene, geom: Geometry, center: np.ndarray,
@@ -94,10 +100,9 @@ def intersect(scene: o3d.t.geometry.RaycastingScene, geom: Geometry, center: np.
     index = np.flatnonzero(np.isfinite(t_hit))
     gid = ans["geometry_ids"].numpy()[index].astype(np.int64)
     tri = geom.offsets[gid] + ans["primitive_ids"].numpy()[index].astype(np.int64)
-    c = geom.corners[tri]
-    n_face = np.cross(c[:, 1] - c[:, 0], c[:, 2] - c[:, 0])
+    plane = geom.planes[tri]
     d = dirs[index]
-    z = np.einsum("ij,ij->i", c[:, 0] - center, n_face) / np.einsum("ij,ij->i", d, n_face)
+    z = (plane[:, 3] - plane[:, :3] @ center) / np.einsum("ij,ij->i", d, plane[:, :3])
     depth = np.zeros(len(dirs))
     depth[index] = z
     points = center + d * z[:, None]
