@@ -314,3 +314,18 @@ def test_benchmark_eval_only_rows(tmp_path):
     header = csv_path.read_text().splitlines()[0].split(",")
     assert {"accuracy", "F@0.5", "run_s", "peak_rss_mb", "status"} <= set(header)
     assert md.read_text().count("\n") == 2 + len(rows)
+
+
+def test_report_prints_every_section_shape():
+    from patchrecon.evaluation.report import jsonable, print_report
+    from patchrecon.log import console
+
+    cloud = evaluate_cloud(grid_plane(10, 10), grid_plane(10, 10), density=0)
+    depth = evaluate_depth(np.ones((4, 4)), np.ones((4, 4)))
+    with console.capture() as cap:
+        print_report({"cloud": cloud, "depth": depth, "poses": {"registered_share": 0.75},
+                      "depth_weak": {"overall": depth, "views": {"000": depth}}})
+    text = cap.get()
+    assert "completeness" in text and "weakly textured" in text and "registered_share" in text
+    assert "000" in text and "0.75" in text
+    assert jsonable({"a": float("nan"), "b": np.float32(2.0)}) == {"a": None, "b": 2.0}

@@ -57,14 +57,27 @@ def cloud_table(res: dict, title: str = "point cloud vs GT") -> Table:
 
 
 def depth_table(res: dict, title: str = "depth maps vs GT") -> Table:
+    """``res``: an ``evaluate_depth_dirs`` result ({overall, views}) or one metrics dict."""
+    overall, views = (res["overall"], res.get("views", {})) if "overall" in res else (res, {})
     table = Table(title=title)
     table.add_column("views")
-    for col in ("abs-rel", "RMSE", "MAE", *(f"<{k}%" for k in res["overall"]["within"]), "valid", "pixels"):
+    for col in ("abs-rel", "RMSE", "MAE", *(f"<{k}%" for k in overall["within"]), "valid", "pixels"):
         table.add_column(col, justify="right")
-    rows = [("all", res["overall"])] + (list(res["views"].items()) if len(res["views"]) <= 12 else [])
+    rows = [("all", overall)] + (list(views.items()) if len(views) <= 12 else [])
     for name, m in rows:
         table.add_row(name, fmt(m["abs_rel"]), fmt(m["rmse"]), fmt(m["mae"]),
                       *(fmt(v, 3) for v in m["within"].values()), fmt(m["valid_share"], 3), str(m["pixels"]))
+    return table
+
+
+def flat_table(res: dict, title: str) -> Table:
+    """Any section of scalar values (e.g. pose metrics) as metric / value rows."""
+    table = Table(title=title)
+    table.add_column("metric")
+    table.add_column("value", justify="right")
+    for k, v in res.items():
+        if isinstance(v, (int, float, str)) or v is None:
+            table.add_row(str(k), v if isinstance(v, str) else fmt(v))
     return table
 
 
@@ -78,11 +91,21 @@ def hull_table(res: dict, title: str = "visual hull") -> Table:
     return table
 
 
+SECTIONS = {"depth": "depth maps vs GT", "depth_weak": "depth maps vs GT, weakly textured pixels"}
+
+
 def print_report(results: dict) -> None:
-    """Print a table per section present: cloud metrics (top level), 'depth', 'visual_hull'."""
-    if "accuracy" in results:
-        console.print(cloud_table(results))
-    if "depth" in results:
-        console.print(depth_table(results["depth"]))
-    if "visual_hull" in results:
-        console.print(hull_table(results["visual_hull"]))
+    """A table per section present: cloud metrics (top level or 'cloud'), 'depth' and 'depth_weak'
+    (evaluate_depth_dirs results or plain depth metrics), 'visual_hull', other dict sections as
+    metric / value tables."""
+    cloud = results if "accuracy" in results else results.get("cloud")
+    if cloud:
+        console.print(cloud_table(cloud))
+    for key, value in results.items():
+        if key in SECTIONS:
+            console.print(depth_table(value, SECTIONS[key]))
+        elif key == "visual_hull":
+            console.print(hull_table(value))
+        elif isinstance(value, dict) and key not in ("cloud", "precision", "recall", "fscore", "counts",
+                                                     "params"):
+            console.print(flat_table(value, key))
