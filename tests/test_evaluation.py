@@ -329,3 +329,27 @@ def test_report_prints_every_section_shape():
     assert "completeness" in text and "weakly textured" in text and "registered_share" in text
     assert "000" in text and "0.75" in text
     assert jsonable({"a": float("nan"), "b": np.float32(2.0)}) == {"a": None, "b": 2.0}
+
+
+def test_cli_eval_poses_section(tmp_path):
+    from patchrecon.scene import Scene, View
+
+    cams, _ = sphere_rig(32)
+    gt = [View(c.name, c.width, c.height, c.K, c.cam_from_world) for c in cams]
+    Scene(gt).to_json(tmp_path / "gt.json")
+    est = []  # the same cameras in a world scaled by 2 and shifted: errors vanish after the Sim(3) fit
+    for v in gt:
+        E = v.cam_from_world.copy()
+        E[:, 3] = 2 * E[:, 3] - E[:, :3] @ np.array([1.0, 2.0, 3.0]) * 2
+        est.append(View(v.name, v.width, v.height, v.K, E))
+    Scene(est[:4]).to_json(tmp_path / "est.json")
+    out = tmp_path / "poses.json"
+    assert cli(["eval", "--sfm", str(tmp_path / "est.json"), "--gt-cameras", str(tmp_path / "gt.json"),
+                "--json", str(out)]) == 0
+    res = json.loads(out.read_text())["poses"]
+    assert res["registered_share"] == pytest.approx(4 / 6) and res["max_rotation_error_deg"] < 1e-6
+    assert res["max_center_error"] < 1e-6
+    renamed = [View(f"x{v.name}", v.width, v.height, v.K, v.cam_from_world) for v in est]
+    Scene(renamed).to_json(tmp_path / "renamed.json")
+    assert cli(["eval", "--sfm", str(tmp_path / "renamed.json"),
+                "--gt-cameras", str(tmp_path / "gt.json")]) == 1

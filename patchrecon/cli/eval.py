@@ -46,6 +46,8 @@ _HELP = (
     "--depth-dir WS/depth --gt-depth-dir SYN/gt_depth [--region-masks SYN/weak_masks]\n\n"
     "[bold]Visual hull[/] (share of CLOUD inside the hull of the masks): patchrecon eval CLOUD.ply "
     "--masks SYN/masks --cameras SYN/gt_colmap\n\n"
+    "[bold]SfM poses[/] (registered share, centre and rotation errors after a Sim(3) fit): patchrecon eval "
+    "--sfm WS/sparse --gt-cameras SYN/gt_colmap\n\n"
     "Sections combine. The JSON holds the cloud metrics at the top level (accuracy, completeness, "
     "overall; precision, recall, fscore keyed by each tolerance as written) and 'depth' / 'visual_hull' "
     "objects; it is written only when every requested evaluation succeeded."
@@ -69,6 +71,8 @@ def eval_cmd(
     cameras: Path = typer.Option(None, "--cameras", help="Cameras of the masks: COLMAP model or scene.json."),
     min_views: int = typer.Option(1, "--min-views", help="Visual hull: views that must see a point."),
     dilate: int = typer.Option(0, "--dilate", help="Visual hull: grow the masks by this many pixels."),
+    sfm: Path = typer.Option(None, "--sfm", help="Estimated cameras: COLMAP model, workspace or scene.json."),
+    gt_cameras: Path = typer.Option(None, "--gt-cameras", help="GT cameras for --sfm."),
     drop_nonfinite: bool = typer.Option(False, "--drop-nonfinite", help="Drop NaN/inf points, not fail."),
     seed: int = typer.Option(0, "--seed", help="Order of the DTU thinning."),
     json_out: Path = typer.Option(None, "--json", help="Write all results to this JSON file."),
@@ -78,7 +82,9 @@ def eval_cmd(
     from ..evaluation.report import print_report, write_json
 
     want_cloud, want_depth, want_hull = gt_points is not None, depth_dir is not None, masks is not None
-    _check_combination(cloud, want_cloud, want_depth, want_hull, gt_depth_dir, cameras)
+    if (sfm is None) != (gt_cameras is None):
+        raise PatchreconError("--sfm and --gt-cameras go together")
+    _check_combination(cloud, want_cloud, want_depth, want_hull, sfm is not None, gt_depth_dir, cameras)
     results: dict = {}
     if want_cloud:
         results.update(_cloud_metrics(cloud, gt_points, parse_tolerances(tolerances), max_dist, density,
@@ -89,6 +95,8 @@ def eval_cmd(
         results["depth"] = evaluate_depth_dirs(depth_dir, gt_depth_dir, region_masks)
     if want_hull:
         results["visual_hull"] = _hull_metrics(cloud, masks, cameras, min_views, dilate, drop_nonfinite)
+    if sfm is not None:
+        results["poses"] = _pose_metrics(sfm, gt_cameras)
     if not results:
         raise PatchreconError("nothing to evaluate")
     print_report(results)
@@ -96,12 +104,12 @@ def eval_cmd(
         write_json(results, json_out)
 
 
-def _check_combination(cloud, want_cloud, want_depth, want_hull, gt_depth_dir, cameras) -> None:
+def _check_combination(cloud, want_cloud, want_depth, want_hull, want_poses, gt_depth_dir, cameras) -> None:
     from ..errors import PatchreconError
 
-    if not (want_cloud or want_depth or want_hull):
-        raise PatchreconError("give --gt-points (cloud metrics), --depth-dir/--gt-depth-dir or "
-                              "--masks/--cameras (see patchrecon eval --help)")
+    if not (want_cloud or want_depth or want_hull or want_poses):
+        raise PatchreconError("give --gt-points (cloud metrics), --depth-dir/--gt-depth-dir, "
+                              "--masks/--cameras or --sfm/--gt-cameras (see patchrecon eval --help)")
     if (want_cloud or want_hull) and cloud is None:
         raise PatchreconError("--gt-points and --masks evaluate a point cloud: give CLOUD.ply")
     if cloud is not None and not (want_cloud or want_hull):
@@ -128,3 +136,16 @@ def _hull_metrics(cloud, masks, cameras, min_views, dilate, drop_nonfinite):
 
     cams, ms = load_masks(masks, load_cameras(cameras))
     return visual_hull_share(read_points(cloud, drop_nonfinite), cams, ms, min_views, dilate)
+
+
+def _pose_metrics(sfm: Path, gt_cameras: Path) -> dict:
+    from ..errors import PatchreconError
+    from ..evaluation.masks import load_cameras
+    from ..evaluation.poses import evaluate_poses
+
+    est = {c.name: c.cam_from_world for c in load_cameras(sfm)}
+    gt = {c.name: c.cam_from_world for c in load_cameras(gt_cameras)}
+    if not set(est) & set(gt):
+        raise PatchreconError(f"no image of {sfm} matches the GT image names of {gt_cameras} "
+                              f"(e.g. '{next(iter(est), '?')}' vs '{next(iter(gt), '?')}')")
+    return evaluate_poses(est, gt)
