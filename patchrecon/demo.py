@@ -10,7 +10,6 @@ from pathlib import Path
 from .config import PipelineConfig, preset, replace_path
 from .log import console
 from .pipeline import RunOptions, run
-from .workspace import write_json_atomic
 
 
 @dataclass
@@ -50,8 +49,9 @@ def demo(out: Path, conf: PipelineConfig | None = None, scene: DemoScene | None 
     ws = run(src / "images", out / "recon", conf, RunOptions(cameras=src / "gt_colmap", adapt=adapt,
                                                                   overwrite=overwrite))
     results = evaluate_demo(ws.root, src, scene)
-    write_json_atomic(out / "metrics.json", results)
-    from .evaluation.report import print_report
+    from .evaluation.report import print_report, write_json
+
+    write_json(results, out / "metrics.json")
 
     console.rule("demo: reconstruction vs exact ground truth")
     print_report(results)
