@@ -1,0 +1,174 @@
+"""Recipe for the shipped default checkpoint: unsupervised training (never GT depth) on many
+synthetic scenes of every preset plus the real scenes of ../shared/data, then export into
+``patchrecon/weights/default.pt`` with its provenance. Resumable: rerun the same command.
+
+    .venv/bin/python pipelines/pretrain.py --out runs/pretrain --minutes 60            # CPU
+    .venv/bin/python pipelines/pretrain.py --out runs/pretrain --minutes 9 --device cuda
+    .venv/bin/python pipelines/pretrain.py --out runs/pretrain --export-only            # copy weights
+
+Curriculum (recorded in the model card): one stage at a fixed crop; scenes are generated once into
+OUT/data/ (held-out evaluation scenes use other seeds, see ``EVAL_SEEDS``).
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import json
+import platform
+import sys
+import time
+from pathlib import Path
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+
+from patchrecon.config import PipelineConfig, replace_path, to_dict  # noqa: E402
+from patchrecon.log import logger, setup_logging  # noqa: E402
+
+SHARED = REPO.parent / "shared" / "data"
+TRAIN_PRESETS = ("rich", "weak", "lighting", "specular", "noisy", "facade", "facade_weak", "hard")
+TRAIN_SEEDS = (11, 12)
+EVAL_SEEDS = (901, 902)
+"""Seeds of the held-out evaluation scenes: never used for training."""
+REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
+DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
+
+TRAIN_SET = [
+    "train.height=224", "train.width=288", "train.max_image_size=400", "train.batch_size=1",
+    "train.num_sources=4", "train.checkpoint_every=100",
+    # VGG on full-size images is ~3x the rest of a CPU step, and the only VGG here is HED's
+    # edge-tuned one: the recipe trains without it (λ5 = 0) and says so in the model card.
+    "loss.w_feature=0.0",
+]
+
+
+def synthetic_scenes(root: Path, views: int, width: int, height: int) -> list[Path]:
+    """Generate (once) one scene per (preset, seed) into root/syn_<preset>_<seed>."""
+    from patchrecon.synthetic import generate
+
+    out = []
+    for preset in TRAIN_PRESETS:
+        for seed in TRAIN_SEEDS:
+            out.append(generate(preset, root / f"syn_{preset}_{seed}", seed=seed, num_views=views,
+                                width=width, height=height))
+    return out
+
+
+def real_scenes(root: Path, max_image_size: int) -> list[Path]:
+    """Workspaces of the real scenes with GT cameras (sfm --cameras, views); skipped when absent."""
+    from patchrecon import sfm, views
+    from patchrecon.config import SfMConfig, ViewsConfig
+
+    out = []
+    for name in REAL:
+        src = SHARED / name
+        if not (src / "images").is_dir() or not (src / "gt_colmap").is_dir():
+            logger.warning(f"{src} not available: not used for training")
+            continue
+        ws = root / f"real_{name}"
+        sfm.main(SfMConfig(max_image_size=max_image_size), src / "images", ws, cameras=src / "gt_colmap")
+        views.main(ViewsConfig(), ws)
+        out.append(ws)
+    return out
+
+
+def train_config(device: str, minutes: float, epochs: int) -> PipelineConfig:
+    from patchrecon.cli.app import build_config
+
+    conf = build_config("default", None, TRAIN_SET)
+    replace_path(conf, "train.device", device)
+    replace_path(conf, "train.max_minutes", float(minutes))
+    replace_path(conf, "train.epochs", int(epochs))
+    return conf
+
+
+def export(run: Path, target: Path = DEFAULT_OUT) -> Path:
+    """Copy the run's last checkpoint (weights, configs, step only: no optimiser) to ``target``."""
+    import torch
+
+    from patchrecon.workspace import atomic_path
+
+    ckpt = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
+    keep = {k: ckpt[k] for k in ("model", "model_conf", "step", "config", "kind") if k in ckpt}
+    keep["model"] = {k: v.to(torch.float32) for k, v in keep["model"].items()}
+    keep["provenance"] = provenance(run, ckpt)
+    with atomic_path(target) as tmp:
+        torch.save(keep, tmp)
+    logger.info(f"exported step {keep['step']} → {target} ({target.stat().st_size / 1e6:.1f} MB)")
+    return target
+
+
+def provenance(run: Path, ckpt: dict) -> dict:
+    """Where the weights came from: recipe, data, steps, wall time, machine, last loss terms."""
+    info = json.loads((run / "pretrain.json").read_text()) if (run / "pretrain.json").exists() else {}
+    info.update({"step": int(ckpt.get("step", 0)), "elapsed_s": float(ckpt.get("elapsed_s", 0.0)),
+                 "last_terms": last_terms(run / "train_log.csv")})
+    return info
+
+
+def last_terms(log: Path, window: int = 50) -> dict:
+    """Mean of every logged term over the last ``window`` steps of train_log.csv."""
+    if not log.exists():
+        return {}
+    with open(log) as f:
+        rows = list(csv.DictReader(f))[-window:]
+    if not rows:
+        return {}
+    keys = [k for k in rows[0] if k not in ("step", "epoch", "lr", "seconds", "time")]
+    out = {}
+    for k in keys:
+        vals = [float(r[k]) for r in rows if r.get(k) not in (None, "", "nan")]
+        if vals:
+            out[k] = round(sum(vals) / len(vals), 5)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, default=REPO / "runs" / "pretrain")
+    p.add_argument("--minutes", type=float, default=60.0, help="training budget (resumes count it)")
+    p.add_argument("--epochs", type=int, default=40)
+    p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
+    p.add_argument("--views", type=int, default=12, help="views per synthetic scene")
+    p.add_argument("--width", type=int, default=400)
+    p.add_argument("--height", type=int, default=300)
+    p.add_argument("--real-max-size", type=int, default=640, help="longest side of the real scenes")
+    p.add_argument("--no-real", action="store_true", help="synthetic scenes only")
+    p.add_argument("--export-only", action="store_true")
+    p.add_argument("--no-export", action="store_true")
+    args = p.parse_args(argv)
+    setup_logging(False)
+    if not args.export_only:
+        from patchrecon.train import train
+
+        t0 = time.time()
+        data = synthetic_scenes(args.out / "data", args.views, args.width, args.height)
+        if not args.no_real:
+            data += real_scenes(args.out / "data", args.real_max_size)
+        conf = train_config(args.device, args.minutes, args.epochs)
+        args.out.mkdir(parents=True, exist_ok=True)
+        record = {"command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
+                  "data": [p.name for p in data], "machine": machine(args.device),
+                  "train_set": TRAIN_SET, "data_seconds": round(time.time() - t0, 1),
+                  "config": to_dict(conf)}
+        (args.out / "pretrain.json").write_text(json.dumps(record, indent=2))
+        train(conf, data, args.out, resume=True)
+    if not args.no_export:
+        export(args.out)
+    return 0
+
+
+def machine(device: str) -> str:
+    import os
+
+    import torch
+
+    if device == "cuda" and torch.cuda.is_available():
+        return f"{torch.cuda.get_device_name(0)} (CUDA), torch {torch.__version__}"
+    cpu = platform.processor() or platform.machine()
+    return f"{cpu}, {os.cpu_count()} CPU cores, torch {torch.__version__}"
+
+
+if __name__ == "__main__":
+    sys.exit(main())
