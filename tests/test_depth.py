@@ -18,7 +18,7 @@ from patchrecon.scene import Scene
 from tests.test_data import make_plane_scene
 from tests.test_train import tiny_conf
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # (2 threads on a shared 2-core machine: tiny ops wait on each other)
 
 
 def _conf(**kw) -> DepthConfig:

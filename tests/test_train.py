@@ -13,7 +13,7 @@ from patchrecon.config import PipelineConfig
 from patchrecon.errors import PatchreconError
 from tests.test_data import make_plane_scene
 
-torch.set_num_threads(2)
+torch.set_num_threads(1)  # (2 threads on a shared 2-core machine: tiny ops wait on each other)
 
 
 def tiny_conf(**train) -> PipelineConfig:
@@ -25,7 +25,7 @@ def tiny_conf(**train) -> PipelineConfig:
     conf.model.channels_last = False  # (oneDNN warm-up of channels-last kernels costs seconds)
     conf.loss.w_feature = 0.0
     t = conf.train
-    t.height, t.width, t.max_image_size, t.num_sources, t.bf16, t.num_threads = 64, 64, 0, 2, False, 2
+    t.height, t.width, t.max_image_size, t.num_sources, t.bf16, t.num_threads = 64, 64, 0, 2, False, 1
     t.epochs, t.checkpoint_every = 1, 0
     for k, v in train.items():
         setattr(t, k, v)
@@ -170,3 +170,30 @@ def test_selfsupervise_continues_an_interrupted_run(tmp_path: Path) -> None:
     assert torch.load(ws / "checkpoints" / "adapted.pt", weights_only=True)["step"] == 4
     with open(ws / "logs" / "selfsup_log.csv", newline="") as f:
         assert [int(r["step"]) for r in csv.DictReader(f)] == [0, 1, 2, 3]
+
+
+TINY_SETS = ["model.feature_channels=[8, 8, 4]", "model.num_depths=[8, 4, 2]", "model.reg_channels=4",
+             "model.channels_last=false", "loss.w_feature=0"]
+
+
+def _sets() -> list[str]:
+    return [a for s in TINY_SETS for a in ("--set", s)]
+
+
+def test_cli_train_and_selfsupervise(scene: Path, tmp_path: Path, capsys) -> None:
+    from patchrecon.cli import main
+
+    out = tmp_path / "cli"
+    args = ["train", str(scene), str(out), "--max-steps", "1", "--height", "64", "--width", "64",
+            "--max-image-size", "0", "--sources", "2", "--no-bf16", "--threads", "1", *_sets()]
+    assert main(args) == 0
+    assert (out / "checkpoints" / "last.pt").exists() and len(_log(out)) == 1
+    assert main(["train", str(out)]) == 1
+    assert "DATA... OUT" in capsys.readouterr().err
+
+    ws = make_plane_scene(tmp_path / "ws", n_views=3, sources=True)
+    args = ["selfsupervise", str(ws), "--weights", "none", "--steps", "1", "--height", "64", "--width",
+            "64", "--max-image-size", "0", "--sources", "2", "--no-bf16", "--set", "selfsup.eval_views=1",
+            *_sets()]
+    assert main(args) == 0
+    assert "loss " in capsys.readouterr().out and (ws / "checkpoints" / "adapted.pt").exists()
