@@ -265,6 +265,9 @@ def run_steps(t: Trainer, steps: StepBatches, start: int, stop: int, budget: Bud
     with progress() as bar:
         task = bar.add_task(label, total=stop, completed=start, terms="")
         for batch in batches(steps, start, stop, num_workers, t.device.type == "cuda"):
+            if budget.exhausted():
+                logger.info(f"{label}: time budget reached after step {step}")
+                break
             t0 = time.perf_counter()
             lr = t.optimizer.param_groups[0]["lr"]
             terms = t.step(batch)
@@ -274,9 +277,6 @@ def run_steps(t: Trainer, steps: StepBatches, start: int, stop: int, budget: Bud
             bar.update(task, completed=step, terms=format_terms(terms))
             if every > 0 and step % every == 0 and step < stop:
                 checkpoint(step)
-            if budget.exhausted():
-                logger.info(f"{label}: time budget reached after step {step}")
-                break
     checkpoint(step)
     return step, terms
 
@@ -334,7 +334,7 @@ def train(conf: PipelineConfig, data: list[Path], out: Path, resume: bool = Fals
         ckpt = read_checkpoint(last)
         conf = _resumed_config(conf, ckpt)
     elif resume:
-        logger.warning(f"nothing to resume in {out}: starting a new run")
+        logger.info(f"nothing to resume in {out}: starting a new run")
     tc = conf.train
     dataset = build_dataset(data, tc.num_sources, tc.height, tc.width, tc.max_image_size, tc.seed,
                             cam_format=tc.cam_format)

@@ -98,10 +98,16 @@ def test_periodic_checkpoints_and_epochs(scene: Path, tmp_path: Path) -> None:
     assert (out / "config.yaml").exists()
 
 
-def test_time_budget_stops_early(scene: Path, tmp_path: Path) -> None:
+def test_time_budget_stops_early_and_counts_across_resumes(scene: Path, tmp_path: Path) -> None:
     out = tmp_path / "budget"
     tr.train(tiny_conf(epochs=50, max_minutes=1e-4), [scene], out)
-    assert len(_log(out)) == 1 and torch.load(out / "checkpoints" / "last.pt", weights_only=True)["step"] == 1
+    assert len(_log(out)) <= 1
+    tr.train(tiny_conf(epochs=50, max_steps=1), [scene], tmp_path / "b2")
+    spent = torch.load(tmp_path / "b2" / "checkpoints" / "last.pt", weights_only=True)["elapsed_s"]
+    assert spent > 0
+    half_spent = spent / 120  # minutes
+    tr.train(tiny_conf(epochs=50, max_steps=5, max_minutes=half_spent), [scene], tmp_path / "b2", resume=True)
+    assert torch.load(tmp_path / "b2" / "checkpoints" / "last.pt", weights_only=True)["step"] == 1
 
 
 def test_split_outputs() -> None:
