@@ -10,7 +10,9 @@ import torch
 
 from patchrecon.models.warping import (
     backproject,
+    feature_table,
     homography_warp,
+    homography_warp_cl,
     inverse_warp,
     relative_pose,
     reproject,
@@ -242,3 +244,22 @@ def test_bf16_features_are_sampled_in_float32():
         vol = homography_warp(src, K, K, torch.eye(4)[None], torch.tensor([[2.0]]))
     assert vol.dtype == torch.float32
     assert torch.allclose(vol[:, :, 0], src.float(), atol=1e-6)
+
+
+@pytest.mark.parametrize("dtype", [torch.float32, torch.bfloat16])
+def test_channels_last_warp_equals_grid_sample_warp(dtype):
+    """The embedding-bag sampler (cost volumes) = grid_sample with zero padding, borders included."""
+    H, W, Hs, Ws = 18, 24, 22, 30
+    E_ref, E_src = _pair()
+    T = relative_pose(E_ref, E_src).repeat(2, 1, 1)
+    T[1, 0, 3] += 0.5  # a second batch element with another pose: many samples outside
+    K_ref, K_src = _K(W, H).repeat(2, 1, 1), _K(Ws, Hs, f=25.0).repeat(2, 1, 1)
+    src = torch.cat([_texture(Hs, Ws, C=5, seed=1), _texture(Hs, Ws, C=5, seed=2)])
+    g = torch.Generator().manual_seed(7)
+    hyps = 0.5 + 5.0 * torch.rand(2, 6, H, W, generator=g)
+    expect = homography_warp(src, K_ref, K_src, T, hyps)
+    got = homography_warp_cl(feature_table(src, dtype), (Hs, Ws), K_ref, K_src, T, hyps)
+    assert got.shape == (2, 6, H, W, 5) and got.dtype == dtype
+    assert 0.1 < (expect == 0).float().mean() < 0.9
+    tol = 1e-5 if dtype == torch.float32 else 1e-2
+    assert (got.permute(0, 4, 1, 2, 3).float() - expect).abs().max() < tol

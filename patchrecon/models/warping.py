@@ -228,3 +228,73 @@ def inverse_warp(
         warped = F.grid_sample(src, grid, mode="bilinear", padding_mode="zeros", align_corners=True)
     warped = warped * valid.to(warped.dtype)
     return warped, valid.float()
+
+
+def feature_table(feat: torch.Tensor, dtype: torch.dtype | None = None) -> torch.Tensor:
+    """(B, C, Hs, Ws) feature map → ((B·(Hs+3)·(Ws+3)), C) row table for ``homography_warp_cl``.
+
+    The map gets a zero border (1 pixel top / left, 2 bottom / right), so bilinear taps never need
+    bounds masks: coordinates clamped onto the border sample exactly grid_sample's zero padding.
+    """
+    B, C, Hs, Ws = feat.shape
+    padded = F.pad(feat.to(dtype or feat.dtype), (1, 2, 1, 2))
+    return padded.permute(0, 2, 3, 1).reshape(B * (Hs + 3) * (Ws + 3), C).contiguous()
+
+
+def homography_warp_cl(
+    table: torch.Tensor,
+    src_size: tuple[int, int],
+    K_ref: torch.Tensor,
+    K_src: torch.Tensor,
+    src_from_ref: torch.Tensor,
+    depth_hyps: torch.Tensor,
+) -> torch.Tensor:
+    """``homography_warp`` with a channels-last result, for building cost volumes fast on the CPU.
+
+    Bilinear sampling with zero padding as a weighted sum of the 4 neighbouring table rows
+    (``F.embedding_bag``, one fused gather per source): the result is already in the channels-last
+    layout the 3D convolutions want. Equal to ``homography_warp`` up to the table's precision.
+
+    Args:
+        table: from ``feature_table`` (zero-bordered rows); src_size: (Hs, Ws) without the border.
+        K_ref, K_src, src_from_ref, depth_hyps (B, D, H, W): as ``homography_warp``.
+    Returns:
+        (B, D, H, W, C) in the table's dtype; permute(0, 4, 1, 2, 3) gives the (B, C, D, H, W) view.
+    """
+    Hs, Ws = src_size
+    B, D, H, W = depth_hyps.shape
+    with torch.autocast(table.device.type, enabled=False):
+        a, b = _ref_rays_in_src(K_ref, K_src, src_from_ref, H, W, torch.float32)
+        # coordinates in the bordered map: u' = u + 1 = (p_0 + p_2) / p_2
+        a, b = a + a[:, 2:3] * a.new_tensor([1.0, 1.0, 0.0]).view(1, 3, 1), b + b[:, 2:3] * b.new_tensor(
+            [1.0, 1.0, 0.0]).view(1, 3, 1)
+        proj = torch.addcmul(b.unsqueeze(-1), a.unsqueeze(2), depth_hyps.float().reshape(B, 1, D, H * W))
+        idx, wts = _bilinear_taps(proj, Hs, Ws)
+        if B > 1:
+            per_image = (Hs + 3) * (Ws + 3)
+            idx += (torch.arange(B, device=idx.device, dtype=idx.dtype) * per_image).view(B, 1, 1, 1)
+        out = F.embedding_bag(idx.view(-1, 4), table, per_sample_weights=wts.view(-1, 4).to(table.dtype),
+                              mode="sum")
+    return out.view(B, D, H, W, -1)
+
+
+def _bilinear_taps(proj: torch.Tensor, Hs: int, Ws: int) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bordered-table row indices (int32) and weights (float32) of the 4 bilinear taps, (B, D, N, 4).
+
+    proj (B, 3, D, N): homogeneous coordinates in the zero-bordered map. Points behind the camera
+    and outside the map are moved onto the zero border, which gives grid_sample's zero padding.
+    """
+    z = proj[:, 2]
+    behind = z <= EPS_Z
+    inv_z = z.clamp(min=EPS_Z).reciprocal_()
+    u = (proj[:, 0] * inv_z).clamp_(0.0, Ws + 1.0).masked_fill_(behind, 0.0)
+    v = (proj[:, 1] * inv_z).clamp_(0.0, Hs + 1.0).masked_fill_(behind, 0.0)
+    u0, v0 = u.floor(), v.floor()
+    fu, fv = u.sub_(u0), v.sub_(v0)
+    row = Ws + 3
+    base = (v0.mul_(row).add_(u0)).int()
+    idx = base.unsqueeze(-1) + torch.tensor([0, 1, row, row + 1], dtype=torch.int32, device=base.device)
+    wy = torch.stack([1.0 - fv, fv], dim=-1)
+    wx = torch.stack([1.0 - fu, fu], dim=-1)
+    wts = (wy.unsqueeze(-1) * wx.unsqueeze(-2)).flatten(-2)
+    return idx, wts

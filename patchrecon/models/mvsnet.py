@@ -1,0 +1,172 @@
+"""MVSNet backbone (one stage at 1/4 resolution) and the input handling shared with the cascade.
+
+Inputs of every backbone (INTERFACES.md)::
+
+    images (B, V, 3, H, W) in [0, 1], view 0 = reference; K (B, V, 3, 3) at (H, W), OpenCV centres;
+    cam_from_world (B, V, 4, 4); depth_min, depth_max (B,)
+
+Any H, W: the model pads bottom / right (replicate) to a multiple of 32 — which leaves K unchanged —
+and crops every output back: the stage at scale s returns ceil(H·s) × ceil(W·s) pixels whose
+intrinsics are ``warping.scale_intrinsics(K, s)`` with s = ``stage["scale"]`` exactly.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+
+import torch
+import torch.nn as nn
+import torch.nn.functional as F
+
+from ..config import ModelConfig
+from ..errors import PatchreconError
+from .modules import (
+    CostRegNet,
+    FeatureNet,
+    confidence_sum4,
+    depth_regression,
+    pad_to_multiple,
+    rows_for_budget,
+    standardize_images,
+    to_channels_last,
+    variance_volume,
+)
+from .warping import feature_table, homography_warp_cl, relative_pose, scale_intrinsics
+
+PAD_MULTIPLE = 32
+"""Images are padded to this multiple (three ×2 down-samplings in the 2D net, three in the 3D U-Net)."""
+
+
+@dataclass
+class Inputs:
+    """Validated, padded network inputs."""
+
+    images: torch.Tensor
+    """(B, V, 3, Hp, Wp) standardised, padded."""
+    K: torch.Tensor
+    """(B, V, 3, 3) float32 at (Hp, Wp) (= at (H, W): padding is bottom / right)."""
+    src_from_ref: list[torch.Tensor]
+    """V−1 tensors (B, 4, 4)."""
+    depth_min: torch.Tensor
+    depth_max: torch.Tensor
+    size: tuple[int, int]
+    """Original (H, W)."""
+
+
+def check_inputs(images, K, cam_from_world, depth_min, depth_max) -> None:
+    """Shape checks at the public entry point (raise PatchreconError with the offending shape)."""
+    if images.dim() != 5 or images.shape[2] != 3:
+        raise PatchreconError(f"images must be (B, V, 3, H, W), got {tuple(images.shape)}")
+    B, V = images.shape[:2]
+    if V < 2:
+        raise PatchreconError(f"need a reference and at least one source view, got V={V}")
+    if tuple(K.shape) != (B, V, 3, 3) or tuple(cam_from_world.shape) != (B, V, 4, 4):
+        raise PatchreconError(f"K {tuple(K.shape)} / cam_from_world {tuple(cam_from_world.shape)} "
+                              f"do not match images {tuple(images.shape)}")
+    if depth_min.shape != (B,) or depth_max.shape != (B,):
+        raise PatchreconError(f"depth_min/max must be (B,)=({B},), got {tuple(depth_min.shape)}")
+
+
+def prepare_inputs(images, K, cam_from_world, depth_min, depth_max) -> Inputs:
+    """Check, standardise and pad the inputs; relative poses of the sources (fp32 geometry)."""
+    check_inputs(images, K, cam_from_world, depth_min, depth_max)
+    H, W = images.shape[-2:]
+    x = standardize_images(images.float())
+    x, _ = pad_to_multiple(x, PAD_MULTIPLE)
+    E = cam_from_world.float()
+    T = [relative_pose(E[:, 0], E[:, v]) for v in range(1, E.shape[1])]
+    return Inputs(x, K.float(), T, depth_min.float(), depth_max.float(), (H, W))
+
+
+class MVSBase(nn.Module):
+    """Shared machinery: per-view features, one cost-volume stage, output assembly."""
+
+    def __init__(self, conf: ModelConfig):
+        super().__init__()
+        self.conf = conf
+        self.channels_last = conf.channels_last
+
+    def view_features(self, feature_net: nn.Module, images: torch.Tensor) -> list[list[torch.Tensor]]:
+        """Run the 2D net view by view (bounded memory): [stage][view] → (B, C_k, h_k, w_k)."""
+        per_stage: list[list[torch.Tensor]] = []
+        for v in range(images.shape[1]):
+            x = images[:, v]
+            if self.channels_last:
+                x = x.contiguous(memory_format=torch.channels_last)
+            for k, f in enumerate(feature_net(x)):
+                if v == 0:
+                    per_stage.append([])
+                per_stage[k].append(f)
+        return per_stage
+
+    def stage(self, feats, K_ref, K_src, T, hyps, reg: nn.Module) -> dict:
+        """One plane sweep: variance volume → 3D U-Net → softmax → depth and confidence.
+
+        Args:
+            feats: V tensors (B, C, h, w), reference first; K_ref / K_src[i] (B, 3, 3) at (h, w).
+            T: V−1 src_from_ref (B, 4, 4); hyps: (B, D, h, w).
+        Returns:
+            {"depth" (B, h, w), "confidence" (B, h, w), "prob" (B, D, h, w), "hyps"}.
+        """
+        B, C, h, w = feats[0].shape
+        D = hyps.shape[1]
+        dtype = torch.get_autocast_dtype("cpu") if torch.is_autocast_enabled("cpu") else torch.float32
+        # float32 tables: the samples go straight into float32 sums (mixed-dtype in-place ops copy)
+        tables = [feature_table(f, torch.float32) for f in feats[1:]]
+
+        def warp(i, hyps_rows, r0):
+            K_rows = K_ref.clone()
+            K_rows[:, 1, 2] -= r0  # the band starts at row r0 of the reference
+            return homography_warp_cl(tables[i], (h, w), K_rows, K_src[i], T[i], hyps_rows)
+
+        rows = rows_for_budget(C, D, w, self.conf.cost_chunk_mb)
+        volume = variance_volume(feats[0], len(tables), warp, hyps, rows, out_dtype=dtype)
+        if not self.channels_last:
+            volume = volume.contiguous()
+        logits = reg(volume).float()
+        del volume
+        prob = torch.softmax(logits, dim=1)
+        return {"depth": depth_regression(prob, hyps), "confidence": confidence_sum4(prob), "prob": prob,
+                "hyps": hyps}
+
+    @staticmethod
+    def crop(x: torch.Tensor, size: tuple[int, int], scale: float) -> torch.Tensor:
+        """Crop a padded (B, h, w) map back to ceil(H·s) × ceil(W·s)."""
+        return x[:, : math.ceil(size[0] * scale), : math.ceil(size[1] * scale)]
+
+
+def uniform_hypotheses(depth_min: torch.Tensor, depth_max: torch.Tensor, n: int) -> torch.Tensor:
+    """(B, n) depths evenly spaced over [depth_min, depth_max], both ends included."""
+    t = torch.linspace(0.0, 1.0, n, device=depth_min.device, dtype=torch.float32)
+    return depth_min[:, None] + (depth_max - depth_min)[:, None] * t
+
+
+class MVSNet(MVSBase):
+    """MVSNet: FeatureNet (C = feature_channels[0]) at 1/4, num_depths[0] planes, one 3D U-Net."""
+
+    def __init__(self, conf: ModelConfig):
+        super().__init__(conf)
+        c = conf.feature_channels[0]
+        self.features = FeatureNet(c)
+        self.reg = CostRegNet(c, conf.reg_channels)
+        self.num_depths = conf.num_depths[0]
+        if self.channels_last:
+            to_channels_last(self)
+
+    def forward(self, images, K, cam_from_world, depth_min, depth_max) -> dict:
+        """See the module docstring; returns depth / confidence (B, H, W) and one stage at 1/4."""
+        inp = prepare_inputs(images, K, cam_from_world, depth_min, depth_max)
+        feats = self.view_features(self.features, inp.images)[0]
+        h, w = feats[0].shape[-2:]
+        Ks = scale_intrinsics(inp.K, 0.25)
+        planes = uniform_hypotheses(inp.depth_min, inp.depth_max, self.num_depths)
+        hyps = planes[:, :, None, None].expand(-1, -1, h, w)
+        out = self.stage(feats, Ks[:, 0], [Ks[:, v] for v in range(1, Ks.shape[1])], inp.src_from_ref, hyps,
+                         self.reg)
+        stage = {"depth": self.crop(out["depth"], inp.size, 0.25),
+                 "confidence": self.crop(out["confidence"], inp.size, 0.25), "scale": 0.25}
+        full = [F.interpolate(out[k][:, None], scale_factor=4.0, mode="bilinear", align_corners=False)[:, 0]
+                for k in ("depth", "confidence")]
+        return {"depth": self.crop(full[0], inp.size, 1.0), "confidence": self.crop(full[1], inp.size, 1.0),
+                "stages": [stage]}

@@ -1,0 +1,91 @@
+"""Backbone registry, ``build_model`` and the checkpoint format.
+
+Checkpoint (INTERFACES.md): ``torch.save({"model": state_dict, "model_conf": to_dict(ModelConfig),
+"step": int, "config": to_dict(PipelineConfig) | None, "kind": "patchrecon-checkpoint", ...extra})``.
+"""
+
+from __future__ import annotations
+
+import pickle
+import zipfile
+from pathlib import Path
+from typing import Any
+
+import torch
+import torch.nn as nn
+
+from ..config import ModelConfig, from_dict, to_dict
+from ..errors import PatchreconError
+from ..workspace import atomic_path
+from .casmvsnet import CascadeMVSNet
+from .modules import to_channels_last
+from .mvsnet import MVSNet
+
+BACKBONES: dict[str, type[nn.Module]] = {"casmvsnet": CascadeMVSNet, "mvsnet": MVSNet}
+CHECKPOINT_KIND = "patchrecon-checkpoint"
+
+
+def build_model(conf: ModelConfig) -> nn.Module:
+    """The backbone named by ``conf.backbone``, randomly initialised (train mode)."""
+    if conf.backbone not in BACKBONES:
+        raise PatchreconError(f"unknown backbone '{conf.backbone}' (choose from {', '.join(BACKBONES)})")
+    return BACKBONES[conf.backbone](conf)
+
+
+def save_checkpoint(path: Path, model: nn.Module, model_conf: ModelConfig, step: int, config: Any = None,
+                    **extra: Any) -> Path:
+    """Write a checkpoint atomically (temp file + rename); ``config`` a PipelineConfig or None."""
+    ckpt = {
+        "model": {k: v.detach().cpu().contiguous() for k, v in model.state_dict().items()},
+        "model_conf": to_dict(model_conf),
+        "step": int(step),
+        "config": to_dict(config) if config is not None else None,
+        "kind": CHECKPOINT_KIND,
+        **extra,
+    }
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with atomic_path(path) as tmp:
+        torch.save(ckpt, tmp)
+    return path
+
+
+def read_checkpoint(path: Path) -> dict:
+    """The checkpoint dict, or PatchreconError naming the file when missing / corrupt / foreign."""
+    path = Path(path)
+    if not path.is_file():
+        raise PatchreconError(f"checkpoint {path} does not exist")
+    try:
+        ckpt = torch.load(path, map_location="cpu", weights_only=True)
+    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, OSError) as e:
+        raise PatchreconError(f"checkpoint {path} is corrupt or not a torch file: {e}") from e
+    if not isinstance(ckpt, dict) or ckpt.get("kind") != CHECKPOINT_KIND or "model" not in ckpt:
+        raise PatchreconError(f"{path} is not a patchrecon checkpoint")
+    return ckpt
+
+
+def load_checkpoint(path: Path, conf: ModelConfig | None = None) -> tuple[nn.Module, dict]:
+    """Build the checkpoint's model and load its weights (eval mode).
+
+    Args:
+        conf: the ModelConfig the caller expects, or None to use the checkpoint's own. A different
+            backbone or architecture (weights that do not fit) raises PatchreconError naming the file.
+    Returns:
+        (model, checkpoint dict).
+    """
+    ckpt = read_checkpoint(path)
+    saved = from_dict(ModelConfig, ckpt["model_conf"])
+    conf = conf or saved
+    if conf.backbone != saved.backbone:
+        raise PatchreconError(f"checkpoint {path} holds a '{saved.backbone}' network, "
+                              f"the config asks for '{conf.backbone}'")
+    model = build_model(conf)
+    try:
+        model.load_state_dict(ckpt["model"], strict=True)
+    except RuntimeError as e:
+        first = str(e).splitlines()[0] if str(e) else "shape mismatch"
+        raise PatchreconError(f"checkpoint {path} does not fit the configured {conf.backbone} "
+                              f"(widths / stages differ): {first}") from e
+    if conf.channels_last:
+        to_channels_last(model)
+    return model.eval(), ckpt

@@ -1,0 +1,208 @@
+"""Backbones: shapes for odd sizes, cascade hypotheses, confidence range, fast paths, checkpoints."""
+
+from __future__ import annotations
+
+import math
+
+import pytest
+import torch
+
+from patchrecon.config import ModelConfig
+from patchrecon.errors import PatchreconError
+from patchrecon.models import BACKBONES, build_model, load_checkpoint, pad_to_multiple, save_checkpoint
+from patchrecon.models.casmvsnet import base_interval, cascade_hypotheses
+from patchrecon.models.modules import confidence_sum4, variance_volume
+from patchrecon.models.warping import feature_table, homography_warp, homography_warp_cl, relative_pose
+
+TINY = dict(feature_channels=(8, 4, 4), num_depths=(8, 8, 8), reg_channels=4)
+"""Small widths so the tests run in seconds (the architecture is the same)."""
+
+
+def _inputs(B=1, V=2, H=37, W=45, seed=0):
+    g = torch.Generator().manual_seed(seed)
+    images = torch.rand(B, V, 3, H, W, generator=g)
+    f = 0.9 * W
+    K = torch.tensor([[f, 0, (W - 1) / 2], [0, f, (H - 1) / 2], [0, 0, 1]]).expand(B, V, 3, 3).clone()
+    E = torch.eye(4).expand(B, V, 4, 4).clone()
+    for v in range(1, V):
+        E[:, v, 0, 3] = 0.1 * v * (-1) ** v
+    return images, K, E, torch.full((B,), 2.0), torch.full((B,), 6.0)
+
+
+@pytest.mark.parametrize("backbone", sorted(BACKBONES))
+@pytest.mark.parametrize("V", [2, 5])
+def test_forward_shapes_odd_size(backbone, V):
+    model = build_model(ModelConfig(backbone=backbone, **TINY)).eval()
+    H, W = 37, 45  # not multiples of 32: padded inside, outputs cropped back
+    with torch.inference_mode():
+        out = model(*_inputs(V=V, H=H, W=W))
+    assert out["depth"].shape == (1, H, W) and out["confidence"].shape == (1, H, W)
+    scales = [s["scale"] for s in out["stages"]]
+    assert scales == ([0.25, 0.5, 1.0] if backbone == "casmvsnet" else [0.25])
+    for s in out["stages"]:
+        assert s["depth"].shape == (1, math.ceil(H * s["scale"]), math.ceil(W * s["scale"]))
+        assert s["confidence"].shape == s["depth"].shape
+    d = out["depth"]
+    assert torch.isfinite(d).all() and d.min() >= 2.0 * 0.5 and d.max() <= 6.0 * 1.5
+    c = out["confidence"]
+    assert c.min() >= 0.0 and c.max() <= 1.0
+
+
+@pytest.mark.parametrize("backbone", sorted(BACKBONES))
+def test_training_forward_backward_reaches_all_parameters(backbone):
+    model = build_model(ModelConfig(backbone=backbone, **TINY)).train()
+    out = model(*_inputs(B=2, V=3, H=32, W=32))
+    loss = out["depth"].mean() + sum(s["depth"].mean() + s["confidence"].mean() for s in out["stages"])
+    loss.backward()
+    grads = [p.grad for p in model.parameters()]
+    assert all(g is not None and torch.isfinite(g).all() for g in grads)
+    assert sum(bool(g.abs().sum() > 0) for g in grads) == len(grads)
+
+
+def test_eval_fast_path_matches_autograd_path():
+    """BatchNorm folding + fused oneDNN conv/ReLU (inference) equal the plain modules (autograd)."""
+    torch.manual_seed(0)
+    model = build_model(ModelConfig(**TINY))
+    for m in model.modules():
+        if isinstance(m, (torch.nn.BatchNorm2d, torch.nn.BatchNorm3d)):
+            m.running_mean.uniform_(-0.5, 0.5)
+            m.running_var.uniform_(0.5, 2.0)
+    model.eval()
+    args = _inputs(V=3, H=32, W=64)
+    plain = model(*args)  # grad enabled: the plain path
+    with torch.inference_mode():
+        fast = model(*args)
+    assert torch.allclose(plain["depth"], fast["depth"], atol=1e-4)
+    assert torch.allclose(plain["confidence"], fast["confidence"], atol=1e-5)
+
+
+def test_bf16_autocast_close_to_fp32():
+    torch.manual_seed(1)
+    model = build_model(ModelConfig(**TINY)).eval()
+    args = _inputs(V=3, H=32, W=64)
+    with torch.inference_mode():
+        ref = model(*args)["depth"]
+        with torch.autocast("cpu", dtype=torch.bfloat16):
+            low = model(*args)["depth"]
+    assert low.dtype == torch.float32
+    assert (low - ref).abs().median() < 0.01 * 4.0  # 1 % of the depth range
+
+
+def test_cascade_hypotheses_positive_and_centred():
+    prev = torch.tensor([[[1.0, 3.0], [5.0, 0.05]]])
+    gamma, floor = torch.tensor([0.2]), torch.tensor([0.5])
+    h = cascade_hypotheses(prev, 8, gamma, floor)
+    assert h.shape == (1, 8, 2, 2)
+    assert (h > 0).all() and (h >= 0.5 - 1e-6).all()
+    assert torch.all(h[:, 1:] > h[:, :-1])
+    span = h[:, -1] - h[:, 0]
+    assert torch.allclose(span, torch.full_like(span, 8 * 0.2))
+    centred = prev >= 0.5 + 8 * 0.2 / 2
+    assert torch.allclose(h.mean(1)[centred], prev[centred], atol=1e-5)
+    assert torch.allclose(h[0, 0, 1, 1], torch.tensor(0.5))  # shifted up, not shrunk
+
+
+def test_base_interval_covers_range_like_dtu():
+    # DTU: 425–905 mm, 48 hypotheses × ratio 4 → 2.5 mm base interval
+    assert base_interval(torch.tensor([425.0]), torch.tensor([905.0]), 48, 4.0).item() == pytest.approx(2.5)
+
+
+def test_network_stage_hypotheses_follow_previous_depth():
+    model = build_model(ModelConfig(**TINY)).eval()
+    seen = []
+    orig = model.stage
+
+    def spy(feats, K_ref, K_src, T, hyps, reg):
+        out = orig(feats, K_ref, K_src, T, hyps, reg)
+        seen.append((hyps, out["depth"]))
+        return out
+
+    model.stage = spy
+    with torch.inference_mode():
+        model(*_inputs(V=3, H=64, W=64))
+    (h1, d1), (h2, d2), (h3, _) = seen
+    assert h1.shape[1] == 8 and torch.allclose(h1[0, :, 0, 0], torch.linspace(2.0, 6.0, 8))
+    up = torch.nn.functional.interpolate(d1[:, None], size=h2.shape[-2:], mode="bilinear")[:, 0]
+    inner = (up - 8 * 2 * 1.06 * (4.0 / 32) / 2) > 1.0  # windows that were not shifted by the floor
+    assert torch.allclose(h2.mean(1)[inner], up[inner], atol=1e-4)
+    assert (h2 > 0).all() and (h3 > 0).all()
+
+
+def test_confidence_sum4():
+    p = torch.softmax(torch.randn(2, 16, 5, 7), 1)
+    c = confidence_sum4(p)
+    assert c.shape == (2, 5, 7) and c.min() >= 0 and c.max() <= 1
+    onehot = torch.zeros(1, 8, 1, 1)
+    onehot[0, 7] = 1.0
+    assert confidence_sum4(onehot).item() == pytest.approx(1.0)
+    flat = torch.full((1, 8, 1, 1), 1 / 8)  # expected index 3.5 → window 2..5
+    assert confidence_sum4(flat).item() == pytest.approx(0.5)
+
+
+def test_variance_volume_bands_equal_whole_and_reference_formula():
+    g = torch.Generator().manual_seed(3)
+    B, C, H, W, D = 1, 4, 12, 16, 5
+    feats = [torch.rand(B, C, H, W, generator=g) for _ in range(3)]
+    K = torch.tensor([[[15.0, 0, 7.5], [0, 15.0, 5.5], [0, 0, 1]]])
+    Es = [torch.eye(4)[None].clone() for _ in range(3)]
+    Es[1][0, 0, 3], Es[2][0, 1, 3] = 0.2, -0.1
+    T = [relative_pose(Es[0], Es[i]) for i in (1, 2)]
+    hyps = torch.linspace(1.0, 4.0, D).view(1, D, 1, 1).expand(B, D, H, W)
+    tables = [feature_table(f) for f in feats[1:]]
+
+    def warp(i, h, r0):
+        Kr = K.clone()
+        Kr[:, 1, 2] -= r0
+        return homography_warp_cl(tables[i], (H, W), Kr, K, T[i], h)
+
+    whole = variance_volume(feats[0], 2, warp, hyps, 0)
+    bands = variance_volume(feats[0], 2, warp, hyps, 5)
+    assert whole.shape == (B, C, D, H, W) and whole.is_contiguous(memory_format=torch.channels_last_3d)
+    assert torch.allclose(whole, bands, atol=1e-6)
+    vols = [feats[0].unsqueeze(2).expand(-1, -1, D, -1, -1)]
+    vols += [homography_warp(feats[i], K, K, T[i - 1], hyps) for i in (1, 2)]
+    expect = torch.stack(vols).var(0, unbiased=False)
+    assert torch.allclose(whole, expect, atol=1e-5)
+
+
+def test_pad_to_multiple_keeps_content():
+    x = torch.rand(2, 3, 33, 50)
+    y, (ph, pw) = pad_to_multiple(x, 32)
+    assert y.shape == (2, 3, 64, 64) and (ph, pw) == (31, 14)
+    assert torch.equal(y[..., :33, :50], x) and torch.equal(y[..., 40, :50], x[..., 32, :])
+
+
+def test_input_checks():
+    model = build_model(ModelConfig(**TINY))
+    images, K, E, dmin, dmax = _inputs(V=2)
+    with pytest.raises(PatchreconError, match="at least one source"):
+        model(images[:, :1], K[:, :1], E[:, :1], dmin, dmax)
+    with pytest.raises(PatchreconError, match="do not match"):
+        model(images, K[:, :1], E, dmin, dmax)
+    with pytest.raises(PatchreconError, match="unknown backbone"):
+        build_model(ModelConfig(backbone="nope"))
+
+
+def test_checkpoint_round_trip_and_mismatch(tmp_path):
+    conf = ModelConfig(**TINY)
+    model = build_model(conf).eval()
+    path = save_checkpoint(tmp_path / "ck" / "m.pt", model, conf, step=7, config=None, note="x")
+    loaded, ckpt = load_checkpoint(path)
+    assert ckpt["step"] == 7 and ckpt["note"] == "x" and ckpt["kind"] == "patchrecon-checkpoint"
+    assert not loaded.training
+    args = _inputs(V=2, H=32, W=32)
+    with torch.inference_mode():
+        assert torch.equal(model(*args)["depth"], loaded(*args)["depth"])
+    with pytest.raises(PatchreconError, match="m.pt.*'casmvsnet'.*'mvsnet'"):
+        load_checkpoint(path, ModelConfig(backbone="mvsnet", **TINY))
+    with pytest.raises(PatchreconError, match="m.pt.*does not fit"):
+        load_checkpoint(path, ModelConfig(feature_channels=(16, 4, 4), num_depths=(8, 8, 8), reg_channels=4))
+    bad = tmp_path / "bad.pt"
+    bad.write_bytes(b"not a checkpoint")
+    with pytest.raises(PatchreconError, match="bad.pt.*corrupt"):
+        load_checkpoint(bad)
+    torch.save({"weights": 1}, tmp_path / "other.pt")
+    with pytest.raises(PatchreconError, match="other.pt is not a patchrecon checkpoint"):
+        load_checkpoint(tmp_path / "other.pt")
+    with pytest.raises(PatchreconError, match="missing.pt does not exist"):
+        load_checkpoint(tmp_path / "missing.pt")
