@@ -11,8 +11,9 @@ from patchrecon.config import ModelConfig
 from patchrecon.errors import PatchreconError
 from patchrecon.models import BACKBONES, build_model, load_checkpoint, pad_to_multiple, save_checkpoint
 from patchrecon.models.casmvsnet import base_interval, cascade_hypotheses
-from patchrecon.models.modules import confidence_sum4, variance_volume
-from patchrecon.models.warping import feature_table, homography_warp, homography_warp_cl, relative_pose
+from patchrecon.models.costvolume import variance_volume
+from patchrecon.models.modules import confidence_sum4
+from patchrecon.models.warping import feature_table, homography_taps, homography_warp, relative_pose
 
 TINY = dict(feature_channels=(8, 4, 4), num_depths=(8, 8, 8), reg_channels=4)
 """Small widths so the tests run in seconds (the architecture is the same)."""
@@ -150,19 +151,32 @@ def test_variance_volume_bands_equal_whole_and_reference_formula():
     hyps = torch.linspace(1.0, 4.0, D).view(1, D, 1, 1).expand(B, D, H, W)
     tables = [feature_table(f) for f in feats[1:]]
 
-    def warp(i, h, r0):
+    def taps(i, h, r0):
         Kr = K.clone()
         Kr[:, 1, 2] -= r0
-        return homography_warp_cl(tables[i], (H, W), Kr, K, T[i], h)
+        return homography_taps((H, W), Kr, K, T[i], h)
 
-    whole = variance_volume(feats[0], 2, warp, hyps, 0)
-    bands = variance_volume(feats[0], 2, warp, hyps, 5)
+    whole = variance_volume(feats[0], tables, taps, hyps, 0)
+    bands = variance_volume(feats[0], tables, taps, hyps, 5)
     assert whole.shape == (B, C, D, H, W) and whole.is_contiguous(memory_format=torch.channels_last_3d)
     assert torch.allclose(whole, bands, atol=1e-6)
     vols = [feats[0].unsqueeze(2).expand(-1, -1, D, -1, -1)]
     vols += [homography_warp(feats[i], K, K, T[i - 1], hyps) for i in (1, 2)]
     expect = torch.stack(vols).var(0, unbiased=False)
     assert torch.allclose(whole, expect, atol=1e-5)
+    # the custom backward (re-sampling, splatting) equals autograd through the explicit formula
+    feats = [f.double().float().requires_grad_() for f in feats]
+    tables = [feature_table(f) for f in feats[1:]]
+    g = torch.rand(B, C, D, H, W, generator=g)
+    (variance_volume(feats[0], tables, taps, hyps, 5) * g).sum().backward()
+    got = [f.grad.clone() for f in feats]
+    for f in feats:
+        f.grad = None
+    vols = [feats[0].unsqueeze(2).expand(-1, -1, D, -1, -1)]
+    vols += [homography_warp(feats[i], K, K, T[i - 1], hyps) for i in (1, 2)]
+    (torch.stack(vols).var(0, unbiased=False) * g).sum().backward()
+    for a, f in zip(got, feats, strict=True):
+        assert torch.allclose(a, f.grad, atol=1e-5)
 
 
 def test_pad_to_multiple_keeps_content():

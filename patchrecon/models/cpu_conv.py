@@ -3,8 +3,9 @@
 With torch 2.13 (oneDNN 3.12) the bf16 weight gradient of ``conv3d`` hangs or segfaults once the
 input is wide (e.g. (1, 8, 8, 224, 288) or (1, 16, 2, 120, 160)); the forward pass and the input
 gradient are fine. ``conv3d_bf16`` runs the forward and the input gradient in one oneDNN call each
-and sums the weight gradient over bands of columns (it is additive over output positions). ConvTranspose3d's weight gradient is the plain convolution's with the roles of
-input and output swapped, so the same banded routine serves both.
+and sums the weight gradient over small tiles of rows × columns (it is additive over positions).
+ConvTranspose3d's weight gradient is the plain convolution's with the roles of input and output
+swapped, so the same tiled routine serves both.
 """
 
 from __future__ import annotations
@@ -12,9 +13,11 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-BAND_COLUMNS = 64
-"""Output columns per weight-gradient call. Failures were seen from width 160 (16+ channels) and
-288 (8 channels) on; every shape of the networks here passed with bands of 64 columns."""
+TILE_COLUMNS = 64
+"""Output columns per weight-gradient call."""
+TILE_PLANE_ELEMENTS = 2**17
+"""Largest channels × rows × columns of an input tile per weight-gradient call. Failures were seen
+from 3·10⁵ on (e.g. (16, 2, 120, 160), (8, 8, 224, 288)); every tile up to 2.5·10⁵ passed."""
 
 
 class _Conv3d(torch.autograd.Function):
@@ -49,26 +52,32 @@ def _fmt(x: torch.Tensor) -> torch.memory_format:
 
 
 def banded_weight_grad(x, g, w, stride, padding) -> torch.Tensor:
-    """Weight gradient of y = conv3d(x, w, stride, padding) given g = dL/dy, summed over column bands.
+    """Weight gradient of y = conv3d(x, w, stride, padding) given g = dL/dy, summed over (row, column)
+    tiles of the output (it is additive over output positions); each tile's input is small.
 
     Args:
         x: (B, I, D, H, W); g: (B, O, Do, Ho, Wo); w: (O, I, kd, kh, kw).
     Returns:
         (O, I, kd, kh, kw) in w's dtype (float32 accumulation).
     """
-    kw, sw, pw = w.shape[4], stride[2], padding[2]
-    xp = F.pad(x, (pw, pw)) if pw else x
-    Wo = g.shape[4]
+    (kh, kw), (sh, sw), (ph, pw) = w.shape[3:], stride[1:], padding[1:]
+    xp = F.pad(x, (pw, pw, ph, ph)) if ph or pw else x
+    Ho, Wo = g.shape[3:]
+    cols = min(Wo, TILE_COLUMNS)
+    rows = max(1, min(Ho, (TILE_PLANE_ELEMENTS // (x.shape[1] * ((cols - 1) * sw + kw)) - kh) // sh + 1))
     total = torch.zeros(w.shape, dtype=torch.float32, device=w.device)
-    pad = [padding[0], padding[1], 0]
     fmt = _fmt(x)
-    for c0 in range(0, Wo, BAND_COLUMNS):
-        c1 = min(c0 + BAND_COLUMNS, Wo)
-        xs = xp[..., c0 * sw : (c1 - 1) * sw + kw].contiguous(memory_format=fmt)
-        gs = g[..., c0:c1].contiguous(memory_format=fmt)
-        total += torch.ops.aten.convolution_backward(
-            gs, xs, w, None, list(stride), pad, [1, 1, 1], False, [0, 0, 0], 1, [False, True, False]
-        )[1].float()
+    for r0 in range(0, Ho, rows):
+        r1 = min(r0 + rows, Ho)
+        for c0 in range(0, Wo, cols):
+            c1 = min(c0 + cols, Wo)
+            xs = xp[..., r0 * sh : (r1 - 1) * sh + kh, c0 * sw : (c1 - 1) * sw + kw]
+            xs = xs.contiguous(memory_format=fmt)
+            gs = g[..., r0:r1, c0:c1].contiguous(memory_format=fmt)
+            total += torch.ops.aten.convolution_backward(
+                gs, xs, w, None, list(stride), [padding[0], 0, 0], [1, 1, 1], False, [0, 0, 0], 1,
+                [False, True, False],
+            )[1].float()
     return total.to(w.dtype)
 
 

@@ -8,8 +8,6 @@ the softmax over depth stay float32.
 
 from __future__ import annotations
 
-import math
-
 import torch
 import torch.nn as nn
 import torch.nn.functional as F
@@ -257,60 +255,6 @@ def confidence_sum4(prob: torch.Tensor) -> torch.Tensor:
     padded = F.pad(prob.unsqueeze(1), (0, 0, 0, 0, 1, 2))
     sum4 = 4.0 * F.avg_pool3d(padded, (4, 1, 1), stride=1, padding=0)[:, 0]
     return torch.gather(sum4, 1, index)[:, 0].clamp(0.0, 1.0)
-
-
-def variance_volume(
-    ref_feat: torch.Tensor, num_src: int, warp, hyps: torch.Tensor, chunk_rows: int = 0,
-    out_dtype: torch.dtype | None = None,
-) -> torch.Tensor:
-    """Variance over views of the warped features, accumulated in place (no stack over views).
-
-    Args:
-        ref_feat: (B, C, H, W) reference features.
-        num_src: number of source views.
-        warp: ``warp(i, hyps_rows, row0) -> (B, D, h, W, C)`` source i sampled (channels-last) for
-            the reference rows [row0, row0 + h) (the caller shifts K's principal point).
-        hyps: (B, D, H, W) per-pixel hypotheses.
-        chunk_rows: rows per band (0: all at once); a band's sums live only while it is built.
-        out_dtype: dtype of the result (float32 accumulation regardless).
-    Returns:
-        (B, C, D, H, W) variance, a channels-last-3d view of a (B, D, H, W, C) buffer.
-    """
-    B, C, H, W = ref_feat.shape
-    D = hyps.shape[1]
-    ref = ref_feat.float().permute(0, 2, 3, 1).contiguous()  # (B, H, W, C)
-    rows = H if chunk_rows <= 0 else min(chunk_rows, H)
-    out = torch.empty(B, D, H, W, C, dtype=out_dtype or torch.float32, device=ref_feat.device)
-    for r0 in range(0, H, rows):
-        r1 = min(r0 + rows, H)
-        band = _variance_rows(ref[:, r0:r1], num_src, warp, hyps[:, :, r0:r1], r0)
-        if rows == H:
-            out = band.to(out.dtype).contiguous()
-        else:
-            out[:, :, r0:r1] = band
-    return out.permute(0, 4, 1, 2, 3)
-
-
-def _variance_rows(ref, num_src, warp, hyps, r0):
-    """E[x²] − E[x]² over the views for one band of rows, (B, D, h, W, C) float32."""
-    ref = ref.unsqueeze(1)  # (B, 1, h, W, C), broadcast over D
-    w = warp(0, hyps, r0)
-    total = w + ref
-    total_sq = torch.addcmul(ref * ref, w, w)
-    for i in range(1, num_src):
-        w = warp(i, hyps, r0)
-        total.add_(w)
-        total_sq.addcmul_(w, w)
-    del w
-    n = 1 + num_src
-    mean = total.div_(n)
-    return total_sq.div_(n).addcmul_(mean, mean, value=-1.0)  # may be −1e-7 where all views agree
-
-
-def rows_for_budget(C: int, D: int, W: int, budget_mb: float) -> int:
-    """Rows per cost-volume band so that one band's buffers (~16·C + 96 bytes a sample) fit ``budget_mb``."""
-    per_row = D * W * (16 * C + 96) / 2**20
-    return max(1, int(math.floor(budget_mb / max(per_row, 1e-9))))
 
 
 def to_channels_last(model: nn.Module) -> nn.Module:

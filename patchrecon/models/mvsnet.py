@@ -21,18 +21,17 @@ import torch.nn.functional as F
 
 from ..config import ModelConfig
 from ..errors import PatchreconError
+from .costvolume import rows_for_budget, variance_volume
 from .modules import (
     CostRegNet,
     FeatureNet,
     confidence_sum4,
     depth_regression,
     pad_to_multiple,
-    rows_for_budget,
     standardize_images,
     to_channels_last,
-    variance_volume,
 )
-from .warping import feature_table, homography_warp_cl, relative_pose, scale_intrinsics
+from .warping import feature_table, homography_taps, relative_pose, scale_intrinsics
 
 PAD_MULTIPLE = 32
 """Images are padded to this multiple (three ×2 down-samplings in the 2D net, three in the 3D U-Net)."""
@@ -115,13 +114,13 @@ class MVSBase(nn.Module):
         # float32 tables: the samples go straight into float32 sums (mixed-dtype in-place ops copy)
         tables = [feature_table(f, torch.float32) for f in feats[1:]]
 
-        def warp(i, hyps_rows, r0):
+        def taps(i, hyps_rows, r0):
             K_rows = K_ref.clone()
             K_rows[:, 1, 2] -= r0  # the band starts at row r0 of the reference
-            return homography_warp_cl(tables[i], (h, w), K_rows, K_src[i], T[i], hyps_rows)
+            return homography_taps((h, w), K_rows, K_src[i], T[i], hyps_rows)
 
         rows = rows_for_budget(C, D, w, self.conf.cost_chunk_mb)
-        volume = variance_volume(feats[0], len(tables), warp, hyps, rows, out_dtype=dtype)
+        volume = variance_volume(feats[0], tables, taps, hyps.detach(), rows, out_dtype=dtype)
         if not self.channels_last:
             volume = volume.contiguous()
         logits = reg(volume).float()

@@ -241,6 +241,70 @@ def feature_table(feat: torch.Tensor, dtype: torch.dtype | None = None) -> torch
     return padded.permute(0, 2, 3, 1).reshape(B * (Hs + 3) * (Ws + 3), C).contiguous()
 
 
+def homography_taps(
+    src_size: tuple[int, int],
+    K_ref: torch.Tensor,
+    K_src: torch.Tensor,
+    src_from_ref: torch.Tensor,
+    depth_hyps: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Bilinear taps of the plane-sweep samples in a ``feature_table``: where and how much to read.
+
+    Args:
+        src_size: (Hs, Ws) of the source map (without the table's border); K_ref, K_src, src_from_ref,
+            depth_hyps (B, D, H, W): as ``homography_warp``.
+    Returns:
+        idx (B·D·H·W, 4) int64 table rows and wts (B·D·H·W, 4) float32 bilinear weights.
+    """
+    Hs, Ws = src_size
+    B, D, H, W = depth_hyps.shape
+    with torch.autocast(depth_hyps.device.type, enabled=False):
+        a, b = _ref_rays_in_src(K_ref, K_src, src_from_ref, H, W, torch.float32)
+        # coordinates in the bordered map: u' = u + 1 = (p_0 + p_2) / p_2
+        one = a.new_tensor([1.0, 1.0, 0.0]).view(1, 3, 1)
+        a, b = a + a[:, 2:3] * one, b + b[:, 2:3] * one
+        proj = torch.addcmul(b.unsqueeze(-1), a.unsqueeze(2), depth_hyps.float().reshape(B, 1, D, H * W))
+        idx, wts = _bilinear_taps(proj, Hs, Ws)
+        if B > 1:
+            per_image = (Hs + 3) * (Ws + 3)
+            idx += (torch.arange(B, device=idx.device, dtype=idx.dtype) * per_image).view(B, 1, 1, 1)
+    return idx.view(-1, 4), wts.view(-1, 4)
+
+
+class _TapSample(torch.autograd.Function):
+    """out[n] = Σ_k wts[n, k]·table[idx[n, k]]: embedding_bag forward; index_add backward (the dense
+    embedding_bag backward sorts all indices, several times slower on the CPU)."""
+
+    @staticmethod
+    def forward(ctx, table, idx, wts):
+        ctx.save_for_backward(table, idx, wts)
+        return F.embedding_bag(idx, table, per_sample_weights=wts.to(table.dtype), mode="sum")
+
+    @staticmethod
+    def backward(ctx, g):
+        table, idx, wts = ctx.saved_tensors
+        g_table = g_wts = None
+        if ctx.needs_input_grad[0]:
+            g_table = splat_taps(g, idx, wts, table.shape[0])
+        if ctx.needs_input_grad[2]:
+            g_wts = torch.stack([(table[idx[:, k]] * g).sum(-1) for k in range(4)], dim=-1).to(wts.dtype)
+        return g_table, None, g_wts
+
+
+def splat_taps(g: torch.Tensor, idx: torch.Tensor, wts: torch.Tensor, rows: int) -> torch.Tensor:
+    """Transpose of tap sampling: (rows, C) table gradient of the sample gradients g (N, C), float32."""
+    out = torch.zeros(rows, g.shape[1], dtype=torch.float32, device=g.device)
+    g = g.float()
+    for k in range(4):
+        out.index_add_(0, idx[:, k].contiguous(), g * wts[:, k : k + 1])
+    return out
+
+
+def sample_taps(table: torch.Tensor, idx: torch.Tensor, wts: torch.Tensor) -> torch.Tensor:
+    """(N, C) samples of a ``feature_table`` at ``homography_taps``; differentiable (table, weights)."""
+    return _TapSample.apply(table, idx, wts)
+
+
 def homography_warp_cl(
     table: torch.Tensor,
     src_size: tuple[int, int],
@@ -261,25 +325,14 @@ def homography_warp_cl(
     Returns:
         (B, D, H, W, C) in the table's dtype; permute(0, 4, 1, 2, 3) gives the (B, C, D, H, W) view.
     """
-    Hs, Ws = src_size
-    B, D, H, W = depth_hyps.shape
+    idx, wts = homography_taps(src_size, K_ref, K_src, src_from_ref, depth_hyps)
     with torch.autocast(table.device.type, enabled=False):
-        a, b = _ref_rays_in_src(K_ref, K_src, src_from_ref, H, W, torch.float32)
-        # coordinates in the bordered map: u' = u + 1 = (p_0 + p_2) / p_2
-        a, b = a + a[:, 2:3] * a.new_tensor([1.0, 1.0, 0.0]).view(1, 3, 1), b + b[:, 2:3] * b.new_tensor(
-            [1.0, 1.0, 0.0]).view(1, 3, 1)
-        proj = torch.addcmul(b.unsqueeze(-1), a.unsqueeze(2), depth_hyps.float().reshape(B, 1, D, H * W))
-        idx, wts = _bilinear_taps(proj, Hs, Ws)
-        if B > 1:
-            per_image = (Hs + 3) * (Ws + 3)
-            idx += (torch.arange(B, device=idx.device, dtype=idx.dtype) * per_image).view(B, 1, 1, 1)
-        out = F.embedding_bag(idx.view(-1, 4), table, per_sample_weights=wts.view(-1, 4).to(table.dtype),
-                              mode="sum")
-    return out.view(B, D, H, W, -1)
+        out = sample_taps(table, idx, wts)
+    return out.view(*depth_hyps.shape, -1)
 
 
 def _bilinear_taps(proj: torch.Tensor, Hs: int, Ws: int) -> tuple[torch.Tensor, torch.Tensor]:
-    """Bordered-table row indices (int32) and weights (float32) of the 4 bilinear taps, (B, D, N, 4).
+    """Bordered-table row indices (int64) and weights (float32) of the 4 bilinear taps, (B, D, N, 4).
 
     proj (B, 3, D, N): homogeneous coordinates in the zero-bordered map. Points behind the camera
     and outside the map are moved onto the zero border, which gives grid_sample's zero padding.
@@ -292,8 +345,8 @@ def _bilinear_taps(proj: torch.Tensor, Hs: int, Ws: int) -> tuple[torch.Tensor, 
     u0, v0 = u.floor(), v.floor()
     fu, fv = u.sub_(u0), v.sub_(v0)
     row = Ws + 3
-    base = (v0.mul_(row).add_(u0)).int()
-    idx = base.unsqueeze(-1) + torch.tensor([0, 1, row, row + 1], dtype=torch.int32, device=base.device)
+    base = (v0.mul_(row).add_(u0)).long()
+    idx = base.unsqueeze(-1) + torch.tensor([0, 1, row, row + 1], dtype=torch.int64, device=base.device)
     wy = torch.stack([1.0 - fv, fv], dim=-1)
     wx = torch.stack([1.0 - fu, fu], dim=-1)
     wts = (wy.unsqueeze(-1) * wx.unsqueeze(-2)).flatten(-2)
