@@ -81,6 +81,20 @@ def scene_range(scene: Scene) -> tuple[float, float] | None:
     return (min(r[0] for r in ranges), max(r[1] for r in ranges)) if ranges else None
 
 
+def fill_sources(scene: Scene, num: int) -> None:
+    """Views without any source (e.g. a synthetic scene.json) get geometric ones (one warning)."""
+    from .data import geometric_sources
+
+    empty = [i for i, v in enumerate(scene.views) if not v.sources]
+    if not empty or len(scene) < 2:
+        return
+    logger.warning(f"{len(empty)} views have no sources in scene.json: choosing them geometrically "
+                   "(run `patchrecon views` for co-visibility sources)")
+    geo = geometric_sources(scene.views, max(num, 1))
+    for i in empty:
+        scene.views[i].sources, scene.views[i].source_kind = geo[i], "geometric"
+
+
 def _valid(lo, hi) -> bool:
     return lo is not None and hi is not None and bool(np.isfinite([lo, hi]).all()) and 0 < lo < hi
 
@@ -174,6 +188,7 @@ def main(conf: DepthConfig, model_conf: ModelConfig, ws: Path, overwrite: bool =
     """Depth maps of every view of the workspace; returns the ``depth/`` folder."""
     ws = Workspace(ws)
     scene = Scene.from_json(ws.scene_json)
+    fill_sources(scene, conf.num_views - 1)
     paths = [output_paths(ws, v) for v in scene.views]
     todo = [i for i, p in enumerate(paths) if overwrite or not all(x.exists() for x in p.values())]
     if not todo:

@@ -85,7 +85,7 @@ def test_max_image_size_and_adapted_weights(ws: Path) -> None:
 def test_view_without_range_or_sources(ws: Path) -> None:
     scene = Scene.from_json(ws / "scene.json")
     scene.views[1].depth_min = scene.views[1].depth_max = None
-    scene.views[3].sources = []
+    scene.views[3].sources = [17, 3]  # out of range, itself: unusable
     scene.to_json(ws / "scene.json")
     dp.main(_conf(), tiny_conf().model, ws)
     summary = json.loads((ws / "summary.json").read_text())["depth"]
@@ -119,3 +119,9 @@ def test_corrupt_or_foreign_checkpoint_is_one_line(ws: Path, tmp_path: Path, cap
     assert main(["depth", str(ws), "--weights", str(tmp_path / "mvsnet.pt")]) == 1
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and "mvsnet.pt" in err[0] and "casmvsnet" in err[0]
+
+
+def test_scene_without_sources_gets_geometric_ones(tmp_path: Path) -> None:
+    ws = make_plane_scene(tmp_path / "nosrc", n_views=3, sources=False)
+    dp.main(_conf(), tiny_conf().model, ws)
+    assert json.loads((ws / "summary.json").read_text())["depth"]["computed"] == 3
