@@ -203,3 +203,14 @@ def test_cli_train_and_selfsupervise(scene: Path, tmp_path: Path, capsys) -> Non
             *_sets()]
     assert main(args) == 0
     assert "loss " in capsys.readouterr().out and (ws / "checkpoints" / "adapted.pt").exists()
+
+
+def test_loader_workers_give_the_same_batches(scene: Path) -> None:
+    from patchrecon.data import build_dataset
+
+    steps = tr.StepBatches(build_dataset([scene], 2, 64, 64, 0, seed=3), batch_size=2, seed=3)
+    a = list(tr.batches(steps, 1, 5, num_workers=0, pin=False))
+    b = list(tr.batches(steps, 1, 5, num_workers=2, pin=False))
+    assert [x["step"] for x in b] == [1, 2, 3, 4]
+    for x, y in zip(a, b, strict=True):
+        assert torch.equal(x["images"], y["images"]) and torch.equal(x["K"], y["K"])
