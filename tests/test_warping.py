@@ -263,3 +263,36 @@ def test_channels_last_warp_equals_grid_sample_warp(dtype):
     assert 0.1 < (expect == 0).float().mean() < 0.9
     tol = 1e-5 if dtype == torch.float32 else 1e-2
     assert (got.permute(0, 4, 1, 2, 3).float() - expect).abs().max() < tol
+
+
+def _random_proj(D=3, N=500, seed=8):
+    g = torch.Generator().manual_seed(seed)
+    a = torch.rand(1, 3, N, generator=g) * torch.tensor([40.0, 30.0, 1.0]).view(1, 3, 1)
+    a[:, 2] += 0.2
+    b = torch.randn(1, 3, 1, generator=g) * torch.tensor([5.0, 5.0, 0.5]).view(1, 3, 1)
+    d = 0.1 + 3 * torch.rand(1, D, N, generator=g)
+    return a, b, d
+
+
+def test_fused_tap_math_equals_eager_taps():
+    from patchrecon.models.fasttaps import taps_math
+    from patchrecon.models.warping import EPS_Z, _bilinear_taps
+
+    a, b, d = _random_proj()
+    idx, wts = taps_math(a, b, d, 20, 30, EPS_Z)
+    idx2, wts2 = _bilinear_taps(torch.addcmul(b.unsqueeze(-1), a.unsqueeze(2), d.unsqueeze(1)), 20, 30)
+    assert torch.equal(idx, idx2) and torch.allclose(wts, wts2, atol=1e-5)  # fp32 rounding of u, v
+    assert ((a[:, 2:3] * d + b[:, 2:3]) <= EPS_Z).any()  # some points behind the camera
+    assert idx.min() >= 0 and idx.max() < 23 * 33
+
+
+@pytest.mark.slow
+def test_compiled_taps_equal_eager():
+    from patchrecon.models import fasttaps
+    from patchrecon.models.warping import EPS_Z
+
+    a, b, d = _random_proj(D=8, N=300_000)
+    got = fasttaps.fast_taps(a, b, d, 200, 300, EPS_Z)
+    assert got is not None
+    idx, wts = fasttaps.taps_math(a, b, d, 200, 300, EPS_Z)
+    assert torch.equal(got[0], idx) and torch.allclose(got[1], wts, atol=1e-6)

@@ -21,6 +21,7 @@ import torch.nn.functional as F
 
 from ..config import ModelConfig
 from ..errors import PatchreconError
+from . import fasttaps
 from .costvolume import rows_for_budget, variance_volume
 from .modules import (
     CostRegNet,
@@ -85,6 +86,7 @@ class MVSBase(nn.Module):
         super().__init__()
         self.conf = conf
         self.channels_last = conf.channels_last
+        fasttaps.set_enabled(conf.compile_taps)
 
     def view_features(self, feature_net: nn.Module, images: torch.Tensor) -> list[list[torch.Tensor]]:
         """Run the 2D net view by view (bounded memory): [stage][view] → (B, C_k, h_k, w_k)."""

@@ -14,6 +14,8 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from .fasttaps import fast_taps
+
 EPS_Z = 1e-6
 """Points with camera z below this (in front-of-camera sense) are invalid."""
 
@@ -263,8 +265,12 @@ def homography_taps(
         # coordinates in the bordered map: u' = u + 1 = (p_0 + p_2) / p_2
         one = a.new_tensor([1.0, 1.0, 0.0]).view(1, 3, 1)
         a, b = a + a[:, 2:3] * one, b + b[:, 2:3] * one
-        proj = torch.addcmul(b.unsqueeze(-1), a.unsqueeze(2), depth_hyps.float().reshape(B, 1, D, H * W))
-        idx, wts = _bilinear_taps(proj, Hs, Ws)
+        d = depth_hyps.float().reshape(B, D, H * W)
+        fused = fast_taps(a, b, d, Hs, Ws, EPS_Z)
+        if fused is None:
+            idx, wts = _bilinear_taps(torch.addcmul(b.unsqueeze(-1), a.unsqueeze(2), d.unsqueeze(1)), Hs, Ws)
+        else:
+            idx, wts = fused
         if B > 1:
             per_image = (Hs + 3) * (Ws + 3)
             idx += (torch.arange(B, device=idx.device, dtype=idx.dtype) * per_image).view(B, 1, 1, 1)
