@@ -102,6 +102,8 @@ class ModelConfig:
     """Memory (MiB) for one band of rows of a cost volume while it is built (1600×1200 needs bands)."""
     channels_last: bool = True
     """Channels-last 2D/3D layouts (what oneDNN's fast CPU convolutions want)."""
+    compile_taps: bool = True
+    """torch.compile the cost-volume sampling arithmetic on large CPU sweeps (3–4× faster; falls back)."""
 
 
 @dataclass
