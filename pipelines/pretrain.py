@@ -35,7 +35,10 @@ REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
 
 TRAIN_SET = [
-    "train.height=224", "train.width=288", "train.max_image_size=400", "train.batch_size=1",
+    # 2 CPU cores: small crops (a 288x224 fp32 step takes ~25 s here, a 160x128 one a few seconds).
+    "train.height=128", "train.width=160", "train.max_image_size=320", "train.batch_size=1",
+    # bf16 training hangs in oneDNN's 3D weight gradient on this torch build (see models/cpu_conv.py).
+    "train.bf16=false",
     "train.num_sources=4", "train.checkpoint_every=100",
     # VGG on full-size images is ~3x the rest of a CPU step, and the only VGG here is HED's
     # edge-tuned one: the recipe trains without it (λ5 = 0) and says so in the model card.
@@ -130,10 +133,10 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--minutes", type=float, default=60.0, help="training budget (resumes count it)")
     p.add_argument("--epochs", type=int, default=40)
     p.add_argument("--device", default="cpu", choices=("cpu", "cuda"))
-    p.add_argument("--views", type=int, default=12, help="views per synthetic scene")
-    p.add_argument("--width", type=int, default=400)
-    p.add_argument("--height", type=int, default=300)
-    p.add_argument("--real-max-size", type=int, default=640, help="longest side of the real scenes")
+    p.add_argument("--views", type=int, default=8, help="views per synthetic scene")
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--real-max-size", type=int, default=400, help="longest side of the real scenes")
     p.add_argument("--no-real", action="store_true", help="synthetic scenes only")
     p.add_argument("--export-only", action="store_true")
     p.add_argument("--no-export", action="store_true")
