@@ -162,8 +162,10 @@ class TrainConfig:
     seed: int = 0
     device: str = "cpu"
     """'cpu' or 'cuda'."""
-    bf16: bool = True
-    """bf16 autocast on CPUs with AMX/AVX-512-bf16 (and on CUDA)."""
+    bf16: bool = False
+    """bf16 autocast for training (CUDA, or CPUs with AMX/AVX-512-bf16). Off by default: with torch
+    2.13's oneDNN, CPU bf16 training of the paper-size network hangs or crashes in the 3D weight
+    gradient (see models/cpu_conv.py); inference (DepthConfig.bf16) is unaffected."""
     num_threads: int = 0
     """torch threads (0: torch's default)."""
     checkpoint_every: int = 200
@@ -264,7 +266,8 @@ class PipelineConfig:
 
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
-    "fast": {"selfsup.steps": 40, "depth.max_image_size": 640, "mesh.depth": 8},
+    "fast": {"selfsup.steps": 40, "depth.max_image_size": 640, "mesh.depth": 8,
+             "train.height": 128, "train.width": 160, "train.max_image_size": 320},
     "quality": {"selfsup.steps": 400, "selfsup.max_minutes": 30.0, "mesh.depth": 10},
 }
 
