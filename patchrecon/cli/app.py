@@ -34,10 +34,16 @@ OverwriteOpt = typer.Option(False, "--overwrite", help="Redo finished outputs in
 
 
 def build_config(preset_name: str = "default", config: Path | None = None,
-                 sets: list[str] | None = None) -> PipelineConfig:
-    """Preset or YAML file, then ``--set key=value`` overrides (values parsed as YAML scalars)."""
+                 sets: list[str] | None = None, options: dict | None = None,
+                 section: str = "") -> PipelineConfig:
+    """Preset or YAML file, then ``--set key=value`` overrides (values parsed as YAML scalars), then
+    the command's own options: ``{"key": value}`` (under ``section.`` when given), None = not given."""
     conf = load_yaml(config) if config else preset(preset_name)
-    return parse_sets(conf, sets)
+    parse_sets(conf, sets)
+    for key, value in (options or {}).items():
+        if value is not None:
+            replace_path(conf, f"{section}.{key}" if section else key, value)
+    return conf
 
 
 def parse_sets(conf: PipelineConfig, sets: list[str] | None) -> PipelineConfig:

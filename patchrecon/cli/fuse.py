@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ..config import FusionConfig, replace_path
+from ..config import FusionConfig
 from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
 
 _D = FusionConfig()
@@ -36,12 +36,10 @@ def fuse(
     from ..log import console
     from ..workspace import Workspace
 
-    conf = build_config(preset, config, set_)
-    for key, value in {"min_consistent_views": min_consistent_views, "max_reproj_error": max_reproj_error,
-                       "max_depth_error": max_depth_error, "conf_threshold": conf_threshold,
-                       "num_sources": num_sources}.items():
-        if value is not None:
-            replace_path(conf, f"fusion.{key}", value)
+    conf = build_config(preset, config, set_, {
+        "min_consistent_views": min_consistent_views, "max_reproj_error": max_reproj_error,
+        "max_depth_error": max_depth_error, "conf_threshold": conf_threshold, "num_sources": num_sources},
+        section="fusion")
     path = fusion.main(conf.fusion, workspace, overwrite=overwrite)
     info = Workspace(workspace).read_summary().get("fuse", {})
     console.print(f"{info.get('points', '?')} points from {info.get('views_fused', '?')} views → {path}")

@@ -6,7 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ..config import MeshConfig, replace_path
+from ..config import MeshConfig
 from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
 
 _D = MeshConfig()
@@ -30,10 +30,8 @@ def mesh(
     from ..log import console
     from ..workspace import Workspace
 
-    conf = build_config(preset, config, set_)
-    for key, value in {"depth": depth, "density_quantile": density_quantile, "crop_to_sparse": crop}.items():
-        if value is not None:
-            replace_path(conf, f"mesh.{key}", value)
+    conf = build_config(preset, config, set_, {"depth": depth, "density_quantile": density_quantile,
+                                                "crop_to_sparse": crop}, section="mesh")
     path = mesh_stage.main(conf.mesh, workspace, overwrite=overwrite)
     info = Workspace(workspace).read_summary().get("mesh", {})
     console.print(f"{info.get('vertices', '?')} vertices, {info.get('triangles', '?')} triangles → {path}")

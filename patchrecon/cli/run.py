@@ -6,7 +6,6 @@ from pathlib import Path
 
 import typer
 
-from ..config import replace_path
 from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
 
 
@@ -33,17 +32,10 @@ def run(
     from ..pipeline import RunOptions
     from ..pipeline import run as run_pipeline
 
-    conf = build_config(preset, config, set_)
-    overrides = {
+    conf = build_config(preset, config, set_, {
         "sfm.max_image_size": max_image_size, "depth.max_image_size": max_image_size,
         "fusion.min_consistent_views": min_consistent_views, "fusion.max_reproj_error": max_reproj_error,
         "fusion.max_depth_error": max_depth_error, "fusion.conf_threshold": conf_threshold,
-        "selfsup.weights": weights,
-    }
-    for key, value in overrides.items():
-        if value is not None:
-            replace_path(conf, key, value)
-    if weights is not None and not adapt:
-        replace_path(conf, "depth.weights", weights)
+        "selfsup.weights": weights, "depth.weights": None if adapt else weights})
     run_pipeline(images, out, conf, RunOptions(cameras=cameras, sparse=sparse, adapt=adapt, mesh=mesh,
                                                overwrite=overwrite))

@@ -6,7 +6,6 @@ from pathlib import Path
 
 import typer
 
-from ..config import replace_path
 from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
 
 
@@ -36,12 +35,9 @@ def sfm(
     from ..log import console
     from ..workspace import Workspace
 
-    conf = build_config(preset, config, set_)
-    overrides = {"max_image_size": max_image_size, "camera_model": camera_model,
-                 "single_camera": single_camera, "matcher": matcher, "mapper": mapper}
-    for key, value in overrides.items():
-        if value is not None:
-            replace_path(conf, f"sfm.{key}", value)
+    conf = build_config(preset, config, set_, {
+        "max_image_size": max_image_size, "camera_model": camera_model, "single_camera": single_camera,
+        "matcher": matcher, "mapper": mapper}, section="sfm")
     ws = Workspace(out)
     out.mkdir(parents=True, exist_ok=True)
     dump_yaml(conf, ws.config_yaml)
