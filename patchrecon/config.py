@@ -267,7 +267,7 @@ class PipelineConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "fast": {"selfsup.steps": 40, "depth.max_image_size": 640, "mesh.depth": 8,
-             "train.height": 128, "train.width": 160, "train.max_image_size": 320},
+             "selfsup.height": 128, "selfsup.width": 160, "selfsup.max_image_size": 320},
     "quality": {"selfsup.steps": 400, "selfsup.max_minutes": 30.0, "mesh.depth": 10},
 }
 

@@ -25,7 +25,7 @@ from benchmark import Row, run_benchmark  # noqa: E402
 SCENE = {"num_views": 10, "width": 320, "height": 240, "seed": 905}
 """Held-out weak-texture scene (seed not used by pretrain.py)."""
 # The CPU budget: VGG features off in every row (same for all, so the comparison stays fair).
-COMMON = ["loss.w_feature=0.0", "train.height=128", "train.width=160", "train.max_image_size=320",
+COMMON = ["loss.w_feature=0.0", "selfsup.height=128", "selfsup.width=160", "selfsup.max_image_size=320",
           "train.bf16=false", "fusion.conf_threshold=0.3"]
 LOSS_ROWS = {
     "pixel": ["loss.photometric=pixel", "loss.w_smooth=0.0", "loss.w_geometric=0.0"],
