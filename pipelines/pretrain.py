@@ -47,14 +47,23 @@ TRAIN_SET = [
 
 
 def synthetic_scenes(root: Path, views: int, width: int, height: int) -> list[Path]:
-    """Generate (once) one scene per (preset, seed) into root/syn_<preset>_<seed>."""
+    """Generate (once) one scene per (preset, seed) into root/syn_<preset>_<seed>, then make it a
+    workspace like a user's (root/ws_<preset>_<seed>: its GT cameras + sparse points → views), so
+    training sees depth ranges from sparse points, not the generator's exact GT depth ranges."""
+    from patchrecon import sfm
+    from patchrecon import views as views_stage
+    from patchrecon.config import SfMConfig, ViewsConfig
     from patchrecon.synthetic import generate
 
     out = []
     for preset in TRAIN_PRESETS:
         for seed in TRAIN_SEEDS:
-            out.append(generate(preset, root / f"syn_{preset}_{seed}", seed=seed, num_views=views,
-                                width=width, height=height))
+            scene = generate(preset, root / f"syn_{preset}_{seed}", seed=seed, num_views=views,
+                             width=width, height=height)
+            ws = root / f"ws_{preset}_{seed}"
+            sfm.main(SfMConfig(), scene / "images", ws, sparse=scene / "gt_colmap")
+            views_stage.main(ViewsConfig(), ws)
+            out.append(ws)
     return out
 
 
