@@ -136,6 +136,48 @@ def last_terms(log: Path, window: int = 50) -> dict:
     return out
 
 
+def write_card(weights: Path, eval_md: Path | None = None) -> Path:
+    """MODEL_CARD.md beside the weights, from the checkpoint's provenance and an evaluation table."""
+    import torch
+
+    ckpt = torch.load(weights, map_location="cpu", weights_only=False)
+    prov, mc = ckpt.get("provenance", {}), ckpt.get("model_conf", {})
+    params = sum(v.numel() for v in ckpt["model"].values())
+    terms = "\n".join(f"| {k} | {v} |" for k, v in prov.get("last_terms", {}).items()
+                      if "/" not in k and k != "total") or "| – | – |"
+    text = f"""# patchrecon default checkpoint
+
+Produced by `pipelines/pretrain.py` in this repository (never edited by hand); loaded by `run`,
+`depth` and `selfsupervise` as `--weights default`.
+
+| | |
+|---|---|
+| backbone | {mc.get("backbone")} (features {mc.get("feature_channels")}, hypotheses {mc.get("num_depths")}) |
+| parameters | {params:,} ({weights.stat().st_size / 1e6:.1f} MB) |
+| command | `{prov.get("command", "?")}` |
+| training overrides | `{" ".join(prov.get("train_set", []))}` |
+| steps | {prov.get("step")} |
+| wall time | {prov.get("elapsed_s", 0) / 60:.1f} min |
+| machine | {prov.get("machine", "?")} |
+| data | {", ".join(prov.get("data", []))} |
+| final total loss (mean of last 50 steps) | {prov.get("last_terms", {}).get("total")} |
+
+Ground truth used in training: none (no depth maps; photos, cameras and sparse points only).
+
+## Final loss terms (mean of the last 50 logged steps, μ-weighted sums over stages)
+
+| term | value |
+|---|---|
+{terms}
+
+"""
+    if eval_md is not None and Path(eval_md).exists():
+        text += "## Evaluation (`pipelines/eval_default.py`)\n\n" + Path(eval_md).read_text()
+    card = weights.parent / "MODEL_CARD.md"
+    card.write_text(text)
+    return card
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, default=REPO / "runs" / "pretrain")
@@ -149,6 +191,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-real", action="store_true", help="synthetic scenes only")
     p.add_argument("--export-only", action="store_true")
     p.add_argument("--no-export", action="store_true")
+    p.add_argument("--card", type=Path, default=None, help="write MODEL_CARD.md with this eval.md")
     args = p.parse_args(argv)
     setup_logging(False)
     if not args.export_only:
@@ -168,6 +211,8 @@ def main(argv: list[str] | None = None) -> int:
         train(conf, data, args.out, resume=True)
     if not args.no_export:
         export(args.out)
+    if args.card is not None or args.export_only:
+        write_card(DEFAULT_OUT, args.card)
     return 0
 
 
