@@ -34,6 +34,8 @@ def demo_config() -> PipelineConfig:
     """The `fast` preset, sized so the demo stays well under 10 minutes on 2 cores."""
     conf = preset("fast")
     replace_path(conf, "depth.max_image_size", 0)
+    replace_path(conf, "selfsup.steps", 20)
+    replace_path(conf, "selfsup.max_minutes", 4.0)
     return conf
 
 
