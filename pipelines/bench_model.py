@@ -38,7 +38,7 @@ from patchrecon.utils import peak_rss_mb  # noqa: E402
 
 PRESETS = {
     "default": {},
-    "lean": {"feature_channels": (16, 8, 8), "num_depths": (32, 16, 8), "reg_channels": 8},
+    "lean": {"feature_channels": (16, 8, 4), "num_depths": (32, 16, 8), "reg_channels": 8},
 }
 
 
