@@ -145,6 +145,12 @@ def write_card(weights: Path, eval_md: Path | None = None) -> Path:
     params = sum(v.numel() for v in ckpt["model"].values())
     terms = "\n".join(f"| {k} | {v} |" for k, v in prov.get("last_terms", {}).items()
                       if "/" not in k and k != "total") or "| – | – |"
+    range_note = ""
+    if any(d.startswith("syn_") for d in prov.get("data", [])):
+        range_note = ("\nCaveat: this run read the synthetic scenes as generated, whose per-view depth "
+                      "*ranges* "
+                      "are the min/max of the GT depth; the recipe now builds workspaces from GT cameras + "
+                      "sparse points instead (`ws_*`), so a rerun removes that.")
     text = f"""# patchrecon default checkpoint
 
 Produced by `pipelines/pretrain.py` in this repository (never edited by hand); loaded by `run`,
@@ -162,7 +168,7 @@ Produced by `pipelines/pretrain.py` in this repository (never edited by hand); l
 | data | {", ".join(prov.get("data", []))} |
 | final total loss (mean of last 50 steps) | {prov.get("last_terms", {}).get("total")} |
 
-Ground truth used in training: none (no depth maps; photos, cameras and sparse points only).
+Ground truth used in training: no depth maps, ever (photos, cameras, sparse points).{range_note}
 
 ## Final loss terms (mean of the last 50 logged steps, μ-weighted sums over stages)
 
