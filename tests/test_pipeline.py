@@ -18,8 +18,9 @@ SETS = ["selfsup.steps=2", "selfsup.height=64", "selfsup.width=96", "selfsup.max
 
 
 def test_run_end_to_end_on_a_tiny_synthetic_scene(tmp_path):
-    from patchrecon.synthetic import generate
     from scipy.spatial import cKDTree
+
+    from patchrecon.synthetic import generate
 
     torch.set_num_threads(1)
     src = generate("rich", tmp_path / "syn", seed=5, num_views=6, width=160, height=128)

@@ -40,6 +40,11 @@ def build_config(preset_name: str = "default", config: Path | None = None,
     the command's own options: ``{"key": value}`` (under ``section.`` when given), None = not given."""
     conf = load_yaml(config) if config else preset(preset_name)
     parse_sets(conf, sets)
+    return apply_options(conf, options, section)
+
+
+def apply_options(conf: PipelineConfig, options: dict | None, section: str = "") -> PipelineConfig:
+    """Set ``conf.<section>.<key> = value`` for every option the user gave (None = not given)."""
     for key, value in (options or {}).items():
         if value is not None:
             replace_path(conf, f"{section}.{key}" if section else key, value)

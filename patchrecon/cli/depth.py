@@ -6,7 +6,6 @@ from pathlib import Path
 
 import typer
 
-from ..config import replace_path
 from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
 
 
@@ -27,11 +26,9 @@ def depth(
     from ..depth import main as run_depth
     from ..workspace import Workspace
 
-    conf = build_config(preset, config, set_)
-    for key, value in {"depth.num_views": num_views, "depth.max_image_size": max_image_size,
-                       "depth.weights": weights, "depth.bf16": bf16, "depth.device": device}.items():
-        if value is not None:
-            replace_path(conf, key, value)
+    conf = build_config(preset, config, set_, {
+        "num_views": num_views, "max_image_size": max_image_size, "weights": weights, "bf16": bf16,
+        "device": device}, section="depth")
     out = run_depth(conf.depth, conf.model, workspace, overwrite=overwrite)
     info = Workspace(workspace).read_summary().get("depth", {})
     if info:

@@ -6,8 +6,7 @@ from pathlib import Path
 
 import typer
 
-from ..config import PipelineConfig, replace_path
-from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
+from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, apply_options, build_config
 
 DeviceOpt = typer.Option(None, "--device", help="cpu or cuda.")
 Bf16Opt = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast (where the hardware supports it).")
@@ -15,10 +14,7 @@ SeedOpt = typer.Option(None, "--seed", help="Random seed (runs on the CPU are bi
 ThreadsOpt = typer.Option(None, "--threads", help="torch threads (0: torch's default).")
 
 
-def _apply(conf: PipelineConfig, overrides: dict) -> None:
-    for key, value in overrides.items():
-        if value is not None:
-            replace_path(conf, key, value)
+_apply = apply_options
 
 
 @app.command()
