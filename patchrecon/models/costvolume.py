@@ -56,8 +56,10 @@ class _Variance(torch.autograd.Function):
         D = taps[0][0].shape[0] // (B * h * W)
         shape = (B, D, h, W, C)
         r = ref.unsqueeze(1)
-        total = sample_taps(tables[0], *taps[0]).view(shape) + r
-        total_sq = torch.addcmul(r * r, total - r, total - r)
+        x = sample_taps(tables[0], *taps[0]).view(shape)
+        total = x + r
+        total_sq = torch.addcmul(r * r, x, x)
+        del x
         for table, (idx, wts) in zip(tables[1:], taps[1:], strict=True):
             x = sample_taps(table, idx, wts).view(shape)
             total.add_(x)

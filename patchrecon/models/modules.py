@@ -239,7 +239,8 @@ def depth_regression(prob: torch.Tensor, hyps: torch.Tensor) -> torch.Tensor:
 def confidence_sum4(prob: torch.Tensor) -> torch.Tensor:
     """MVSNet photometric confidence: P summed over the 4 hypotheses around the expected index.
 
-    The window is {i−1, i, i+1, i+2} for i = floor(Σ_d P(d)·d) (MVSNet's convention).
+    The window is {i−1, i, i+1, i+2} for i = floor(Σ_d P(d)·d) (MVSNet's convention), clipped to
+    the volume; computed by gathering those 4 slices (not pooling the whole volume).
     Args:
         prob: (B, D, H, W). Returns: (B, H, W) in [0, 1].
 
@@ -252,9 +253,10 @@ def confidence_sum4(prob: torch.Tensor) -> torch.Tensor:
     with torch.no_grad():
         idx = torch.arange(D, device=prob.device, dtype=prob.dtype).view(1, D, 1, 1)
         index = (prob * idx).sum(1, keepdim=True).long().clamp(0, D - 1)
-    padded = F.pad(prob.unsqueeze(1), (0, 0, 0, 0, 1, 2))
-    sum4 = 4.0 * F.avg_pool3d(padded, (4, 1, 1), stride=1, padding=0)[:, 0]
-    return torch.gather(sum4, 1, index)[:, 0].clamp(0.0, 1.0)
+        window = index + torch.arange(-1, 3, device=prob.device).view(1, 4, 1, 1)
+        inside = (window >= 0) & (window < D)
+    taps = torch.gather(prob, 1, window.clamp(0, D - 1)) * inside
+    return taps.sum(1).clamp(0.0, 1.0)
 
 
 def to_channels_last(model: nn.Module) -> nn.Module:
