@@ -232,10 +232,10 @@ def test_folder_of_scenes(tmp_path: Path) -> None:
 
 def test_fit_K_to_quarter_resolution_cams() -> None:
     K = np.array([[361.5, 0, 82.0], [0, 361.5, 66.0], [0, 0, 1]])  # DTU training cams: 160x128
-    K4 = data._fit_K_to_image(K, 640, 512, Path("cam.txt"))
+    K4 = data.fit_K_to_image(K, 640, 512, Path("cam.txt"))
     assert K4[0, 0] == pytest.approx(4 * 361.5) and K4[0, 2] == pytest.approx((82.0 + 0.5) * 4 - 0.5)
     full = np.array([[500.0, 0, 319.5], [0, 500.0, 255.5], [0, 0, 1]])
-    assert np.array_equal(data._fit_K_to_image(full, 640, 512, Path("cam.txt")), full)
+    assert np.array_equal(data.fit_K_to_image(full, 640, 512, Path("cam.txt")), full)
 
 
 # -- MVSNet-format datasets ----------------------------------------------------------------------

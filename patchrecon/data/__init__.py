@@ -34,8 +34,8 @@ from .dataset import (
 )
 from .scenes import (
     SceneData,
-    _fit_K_to_image,
     find_scenes,
+    fit_K_to_image,
     geometric_sources,
     pick_sources,
     prepare_scene,
@@ -47,4 +47,4 @@ from .scenes import (
 __all__ = ["MVSDataset", "SceneData", "backproject", "build_dataset", "check_size", "crop_view",
            "find_scenes", "geometric_sources", "pick_sources", "prepare_scene", "project",
            "read_dtu_training", "read_image", "read_mvsnet_scene", "read_workspace", "resize_scale",
-           "resize_view", "_fit_K_to_image"]
+           "resize_view", "fit_K_to_image"]

@@ -99,7 +99,7 @@ def _numeric_id(path: Path) -> int | None:
     return int(m.group(1)) if m else None
 
 
-def _fit_K_to_image(K: np.ndarray, width: int, height: int, where: Path) -> np.ndarray:
+def fit_K_to_image(K: np.ndarray, width: int, height: int, where: Path) -> np.ndarray:
     """Cameras stored for a downsampled image (MVSNet's DTU training cams are at 1/4): rescale K.
 
     Detected from the principal point: a K whose (cx, cy) sits near the centre of an image 2, 4 or 8
@@ -128,7 +128,7 @@ def _views_from_cams(cam_files: dict[int, Path], image_files: dict[int, list[Pat
         h, w = _image_size(image_files[vid][0])
         srcs = [(index[s], c) for s, c in pairs.get(vid, []) if s in index and s != vid]
         views.append(View(name=image_files[vid][0].name, width=w, height=h,
-                          K=_fit_K_to_image(K, w, h, cam_files[vid]), cam_from_world=E[:3],
+                          K=fit_K_to_image(K, w, h, cam_files[vid]), cam_from_world=E[:3],
                           depth_min=dmin, depth_max=dmax, sources=[s for s, _ in srcs],
                           scores=[c for _, c in srcs]))
         images.append(image_files[vid])
