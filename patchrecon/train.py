@@ -174,8 +174,8 @@ class CsvLog:
             self.columns = list(rows[0].keys()) if rows else None
             rows = [r for r in rows if int(r["step"]) < keep_below]  # a crash may have logged past it
             self._rewrite(rows)
-        elif self.path.exists():
-            self.path.unlink()
+        else:  # a fresh run: the log exists from the start, empty until the first step
+            self._rewrite([])
 
     def _rewrite(self, rows: list[dict]) -> None:
         with open(self.path, "w", newline="") as f:

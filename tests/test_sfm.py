@@ -160,13 +160,14 @@ def test_sfm_registers_all_views_with_accurate_poses(scene, sfm_run):
 def test_sfm_workspace_images_match_cameras_and_sizes_differ(sfm_run):
     ws = Workspace(sfm_run[0])
     rec = read_model(ws.sparse)
-    sizes = set()
+    widths = {}
     for im in rec.images.values():
         cam = rec.cameras[im.camera_id]
         h, w = cv2.imread(str(ws.images / im.name), cv2.IMREAD_GRAYSCALE).shape
         assert (w, h) == (cam.width, cam.height)
-        sizes.add((w, h))
-    assert len(sizes) == 2  # the odd-sized view got its own camera
+        widths[im.name] = w
+    odd = widths.pop("view03.png")  # 384 px wide photo; the others are 320 (undistortion trims a little)
+    assert odd > 1.1 * max(widths.values()) and min(widths.values()) > 0.9 * 320
 
 
 def test_sfm_summary_and_logs(sfm_run):
