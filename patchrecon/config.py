@@ -132,9 +132,12 @@ class LossConfig:
     """Per-pixel robust selection of the k best sources for the photometric term (0: mean of all)."""
     vgg_weights: str = ""
     """Path of a torchvision-format vgg16 state dict; empty: env PATCHRECON_VGG16, hub cache, HED."""
-    smooth_depth_scale: float = 510.0
-    """Smoothness sees depth · this / (depth_max − depth_min): λ4 was tuned on DTU depths in mm (range
-    ≈ 510 mm), so this keeps its meaning in any scene unit. 0: raw depth."""
+    smooth_depth_scale: float = 2.0
+    """Smoothness sees depth · this / (depth_max − depth_min), the same in any scene unit (0: raw depth).
+    Measured here (160×128 crops, 4 synthetic scenes, held-out rich scene, share within 1 % after 200
+    steps from random init): 510 (DTU's range in mm, the paper's units) collapses the network to a
+    constant depth (0.02); 20 → 0.06 at step 100; 2 → 0.39; no smoothness → 0.43. At 2 the term
+    decides only where the photometric gradient is flat (weak texture)."""
 
 
 @dataclass

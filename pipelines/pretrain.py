@@ -43,6 +43,13 @@ TRAIN_SET = [
     # VGG on full-size images is ~3x the rest of a CPU step, and the only VGG here is HED's
     # edge-tuned one: the recipe trains without it (λ5 = 0) and says so in the model card.
     "loss.w_feature=0.0",
+    # Smoothness slows the first steps from random init (within-1 % on a held-out rich scene after 200
+    # steps: 0.43 without, 0.39 with λ4 = 0.01 at smooth_depth_scale 2): pretraining leaves it to the
+    # per-scene self-supervision, which uses the default λ4.
+    "loss.w_smooth=0.0",
+    # ~170 samples per epoch here: the paper's "halve every 2 epochs" (13k DTU steps) would decay the
+    # rate to nothing within the CPU budget; every 4 epochs gives ~3 halvings in 2000 steps.
+    "train.lr_halve_every=4",
 ]
 
 
