@@ -1,5 +1,6 @@
-"""The shipped default checkpoint (patchrecon/weights/default.pt): it loads, has its provenance, and
-gives finite depths inside the depth range on a small synthetic scene."""
+"""The shipped default checkpoint (patchrecon/weights/default.pt): it loads, has its provenance,
+gives finite depths inside the depth range on a small synthetic scene, and those depths follow the
+scene (far more of them near the GT than a random-init network's)."""
 
 import numpy as np
 import pytest
@@ -9,13 +10,20 @@ from patchrecon.config import ModelConfig
 from patchrecon.runtime import DEFAULT_WEIGHTS, load_weights
 
 
-def _sample(tmp_path, views=3, width=160, height=128):
+def _sample(tmp_path, views=3, width=160, height=128, index=0):
     from patchrecon.data import build_dataset
     from patchrecon.synthetic import generate
 
     scene = generate("rich", tmp_path / "syn", seed=3, num_views=6, width=width, height=height)
     ds = build_dataset([scene], views - 1, height, width, max(width, height), seed=0, random=False)
-    return ds[0]
+    return ds[index]
+
+
+def _depth(model, s) -> np.ndarray:
+    with torch.inference_mode():
+        out = model.eval()(s["images"][None], s["K"][None], s["cam_from_world"][None],
+                           s["depth_min"].reshape(1), s["depth_max"].reshape(1))
+    return out["depth"][0].numpy()
 
 
 def test_default_checkpoint_is_shipped_with_provenance():
@@ -43,3 +51,21 @@ def test_default_checkpoint_gives_finite_depths_inside_the_range(tmp_path):
     assert depth.min() >= dmin - margin and depth.max() <= dmax + margin
     assert depth.std() > 0.01 * (dmax - dmin)  # not a constant map
     assert 0.0 <= conf.min() and conf.max() <= 1.0
+
+
+def test_default_checkpoint_follows_the_scene_unlike_random_init(tmp_path):
+    from patchrecon.io.pfm import read_pfm
+    from patchrecon.models.registry import build_model
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    s = _sample(tmp_path, views=5, width=320, height=256, index=2)
+    gt = read_pfm(tmp_path / "syn" / "gt_depth" / f"{int(s['ref_index']):03d}.pfm")
+    valid = gt > 0
+
+    def within_2pct(depth):
+        return float((np.abs(depth[valid] - gt[valid]) < 0.02 * gt[valid]).mean())
+
+    trained = within_2pct(_depth(load_weights("default", ModelConfig()).model, s))
+    random = within_2pct(_depth(build_model(ModelConfig()), s))
+    assert trained >= 0.3 and trained >= 3 * random, (trained, random)

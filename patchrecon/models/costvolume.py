@@ -13,6 +13,7 @@ import math
 
 import torch
 
+from .fasttaps import fast_variance
 from .warping import sample_taps, splat_taps
 
 
@@ -56,6 +57,12 @@ class _Variance(torch.autograd.Function):
         D = taps[0][0].shape[0] // (B * h * W)
         shape = (B, D, h, W, C)
         r = ref.unsqueeze(1)
+        if not any(ctx.needs_input_grad) and len(tables) > 0:  # inference: one fused pass if compiled
+            xs = [sample_taps(t, idx, wts).view(shape) for t, (idx, wts) in zip(tables, taps, strict=True)]
+            var = fast_variance(r, xs, out_dtype)
+            if var is not None:
+                return var
+            del xs
         x = sample_taps(tables[0], *taps[0]).view(shape)
         total = x + r
         total_sq = torch.addcmul(r * r, x, x)
@@ -90,7 +97,8 @@ class _Variance(torch.autograd.Function):
         return (g_ref, None, None, *g_tables)
 
 
-def rows_for_budget(C: int, D: int, W: int, budget_mb: float) -> int:
-    """Rows per band so that one band's buffers (~16·C + 96 bytes a sample) fit ``budget_mb``."""
-    per_row = D * W * (16 * C + 96) / 2**20
+def rows_for_budget(C: int, D: int, W: int, budget_mb: float, sources: int = 0) -> int:
+    """Rows per band so that one band's buffers fit ``budget_mb``: ~16·C + 96 bytes a sample, plus
+    4·C per source where inference holds every source's samples for the fused variance."""
+    per_row = D * W * (16 * C + 96 + 4 * C * sources) / 2**20
     return max(1, int(math.floor(budget_mb / max(per_row, 1e-9))))

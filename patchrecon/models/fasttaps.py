@@ -1,9 +1,11 @@
-"""The per-sample arithmetic of the plane sweep as one ``torch.compile``d CPU kernel (optional).
+"""The per-sample arithmetic of the plane sweep as ``torch.compile``d CPU kernels (optional).
 
 Building the bilinear taps of a cost volume is ~25 element-wise passes in eager PyTorch; Inductor
-fuses them into one loop, 3–4× faster on the CPU (measured at 1600×1200). Used only where it pays:
-large sweeps, no autograd through the hypotheses, a working compiler. The first call compiles
-(seconds; Inductor caches on disk), shapes are dynamic; any failure falls back to eager for good.
+fuses them into one loop, 3–4× faster on the CPU (measured at 1600×1200). Likewise the variance of
+V sampled views (sum, sum of squares, mean, cast) becomes one pass over the samples instead of
+~2V + 3 (stage 2 of 640×480, 4 sources: 0.35 → 0.12 s on one core). Used only where it pays:
+large sweeps, no autograd, a working compiler. The first call compiles (seconds; Inductor caches
+on disk), shapes are dynamic; any failure falls back to eager for good.
 """
 
 from __future__ import annotations
@@ -15,7 +17,7 @@ from ..log import logger
 MIN_SAMPLES = 1 << 21
 """Sweeps with fewer samples (D·H·W) stay eager (no compile for tests and small images)."""
 
-_STATE: dict = {"enabled": True, "fn": None}
+_STATE: dict = {"enabled": True, "fn": None, "var": None}
 
 
 def set_enabled(enabled: bool) -> None:
@@ -52,5 +54,33 @@ def fast_taps(a, b, d, Hs: int, Ws: int, eps: float):
         return _STATE["fn"](a, b, d, Hs, Ws, eps)
     except Exception as e:  # no compiler, unsupported platform...: eager from now on
         logger.warning(f"compiled cost-volume taps unavailable, eager instead: {type(e).__name__}: {e}")
+        _STATE["enabled"] = False
+        return None
+
+
+def variance_math(ref: torch.Tensor, xs: list[torch.Tensor], out_dtype: torch.dtype) -> torch.Tensor:
+    """Eager reference of the fused variance: ref (B, 1, h, W, C), xs V−1 × (B, D, h, W, C) float32
+    → E[x²] − E[x]² over the V views, (B, D, h, W, C) in ``out_dtype``."""
+    total = ref + xs[0]
+    sq = ref * ref + xs[0] * xs[0]
+    for x in xs[1:]:
+        total = total + x
+        sq = sq + x * x
+    n = len(xs) + 1
+    mean = total / n
+    return (sq / n - mean * mean).to(out_dtype)
+
+
+def fast_variance(ref: torch.Tensor, xs: list[torch.Tensor], out_dtype: torch.dtype) -> torch.Tensor | None:
+    """The compiled ``variance_math``, or None where it does not apply (caller goes eager)."""
+    if not _STATE["enabled"] or xs[0].numel() < MIN_SAMPLES or ref.device.type != "cpu" \
+            or torch.is_grad_enabled() and any(x.requires_grad for x in (ref, *xs)):
+        return None
+    try:
+        if _STATE["var"] is None:
+            _STATE["var"] = torch.compile(variance_math, dynamic=True)
+        return _STATE["var"](ref, xs, out_dtype)
+    except Exception as e:
+        logger.warning(f"compiled cost-volume variance unavailable, eager instead: {type(e).__name__}: {e}")
         _STATE["enabled"] = False
         return None

@@ -121,7 +121,8 @@ class MVSBase(nn.Module):
             K_rows[:, 1, 2] -= r0  # the band starts at row r0 of the reference
             return homography_taps((h, w), K_rows, K_src[i], T[i], hyps_rows)
 
-        rows = rows_for_budget(C, D, w, self.conf.cost_chunk_mb)
+        held = 0 if torch.is_grad_enabled() else len(tables)  # inference keeps all samples of a band
+        rows = rows_for_budget(C, D, w, self.conf.cost_chunk_mb, held)
         volume = variance_volume(feats[0], tables, taps, hyps.detach(), rows, out_dtype=dtype)
         if not self.channels_last:
             volume = volume.contiguous()
