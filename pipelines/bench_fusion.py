@@ -27,21 +27,11 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from patchrecon.io.pfm import write_pfm  # noqa: E402
 from patchrecon.scene import Scene, View  # noqa: E402
+from patchrecon.synthetic.cameras import look_at  # noqa: E402
 from patchrecon.workspace import Workspace  # noqa: E402
 
 SPHERES = ((0.0, 0.0, 0.4, 0.4), (0.6, 0.3, 0.2, 0.2), (-0.5, 0.5, 0.25, 0.25))
 """(cx, cy, cz, r) of the spheres standing on the ground plane z = 0."""
-
-
-def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """3x4 world→camera [R|t] of a camera at ``center`` looking at ``target`` (world z up)."""
-    z = target - center
-    z /= np.linalg.norm(z)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    y = np.cross(z, x)
-    R = np.stack([x, y, z])
-    return np.c_[R, -R @ center]
 
 
 def arc_cameras(num_views: int, radius: float = 3.0, seed: int = 0, arc: float = 120.0) -> list[np.ndarray]:

@@ -13,6 +13,7 @@ import torch
 from patchrecon import data
 from patchrecon.errors import PatchreconError
 from patchrecon.scene import Scene, View
+from patchrecon.synthetic.cameras import look_at
 
 torch.set_num_threads(1)
 
@@ -21,13 +22,8 @@ torch.set_num_threads(1)
 
 
 def _look_at(C: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """3x4 world→camera of a camera at C looking at target (y down)."""
-    z = target - C
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    return np.hstack([R, (-R @ C)[:, None]])
+    """3x4 world→camera of a camera at C looking at target (world −y up)."""
+    return look_at(C, target, up=np.array([0.0, -1.0, 0.0]))
 
 
 def _texture(X: np.ndarray, Y: np.ndarray, seed: int = 0) -> np.ndarray:

@@ -20,6 +20,7 @@ from patchrecon.config import SfMConfig
 from patchrecon.errors import PatchreconError
 from patchrecon.evaluation.poses import evaluate_poses
 from patchrecon.io.colmap import match_image_names, poses_by_name, read_model
+from patchrecon.synthetic.cameras import look_at
 from patchrecon.workspace import Workspace
 
 from .conftest import shared_scene
@@ -29,15 +30,6 @@ BOXES = np.array([  # (min xyz, max xyz), z up: ground, back wall, three blocks
     [-3, -3, -0.2, 3, 3, 0.0], [-3, 2.0, 0.0, 3, 2.2, 2.5], [-0.8, -0.6, 0.0, 0.2, 0.4, 1.0],
     [0.6, 0.2, 0.0, 1.3, 0.9, 0.6], [-2.0, 0.5, 0.0, -1.3, 1.2, 1.5]], dtype=np.float64)
 LO, HI = np.array([-3, -3, -0.2]), np.array([3, 3, 2.5])
-
-
-def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """(3, 4) world→camera of a camera at ``center`` looking at ``target`` (z up, OpenCV axes)."""
-    z = (target - center) / np.linalg.norm(target - center)
-    x = np.cross(z, [0.0, 0.0, 1.0])
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    return np.hstack([R, (-R @ center)[:, None]])
 
 
 def raycast(origin: np.ndarray, dirs: np.ndarray) -> np.ndarray:

@@ -10,6 +10,7 @@ import pytest
 
 from patchrecon.config import ViewsConfig
 from patchrecon.scene import Scene
+from patchrecon.synthetic.cameras import look_at as synthetic_look_at
 from patchrecon.views import main, select_views
 from patchrecon.views.covisibility import covisibility, g_theta, ranked_row, segment_pairs, track_pair_chunks
 from patchrecon.views.sparse_model import SparseModel, load_sparse
@@ -18,11 +19,7 @@ from patchrecon.views.sparse_model import SparseModel, load_sparse
 # -- helpers ---------------------------------------------------------------------------------------------
 def look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
     """(3, 4) world→camera of a camera at ``center`` looking at ``target`` (world y up)."""
-    z = (target - center) / np.linalg.norm(target - center)
-    x = np.cross(z, [0.0, 1.0, 0.0])
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
-    return np.c_[R, -R @ center]
+    return synthetic_look_at(center, target, up=np.array([0.0, 1.0, 0.0]))
 
 
 def ring_model(n: int = 12, radius: float = 5.0, points: np.ndarray | None = None, size=(64, 48),

@@ -43,14 +43,11 @@ class PlaneViews:
 
 
 def _look_at(center: np.ndarray, target: np.ndarray) -> np.ndarray:
-    """cam_from_world (4, 4) of a camera at ``center`` looking at ``target`` (y down)."""
-    z = target - center
-    z /= np.linalg.norm(z)
-    x = np.cross([0.0, 1.0, 0.0], z)
-    x /= np.linalg.norm(x)
-    R = np.stack([x, np.cross(z, x), z])
+    """cam_from_world (4, 4) of a camera at ``center`` looking at ``target`` (world −y up)."""
+    from ..synthetic.cameras import look_at
+
     E = np.eye(4)
-    E[:3, :3], E[:3, 3] = R, -R @ center
+    E[:3] = look_at(center, target, up=np.array([0.0, -1.0, 0.0]))
     return E
 
 
