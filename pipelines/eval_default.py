@@ -82,7 +82,7 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_real and DINO.is_dir():
         dino = [dino_row(args.out, w) for w in ("none", "default")]
         (args.out / "dino.json").write_text(json.dumps(dino, indent=2))
-        text += "\n## dinoSR, GT cameras, no adaptation\n\n"
+        text += "\n## dinoSR, GT cameras, no adaptation (its photos and cameras are training data)\n\n"
         text += "| weights | points fused | visual-hull precision |\n"
         text += "|---|---|---|\n" + "".join(f"| {d['weights']} | {d['points']} | "
                                             f"{d['visual_hull_precision']:.3f} |\n" for d in dino)

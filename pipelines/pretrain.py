@@ -177,6 +177,13 @@ Produced by `pipelines/pretrain.py` in this repository (never edited by hand); l
 
 Ground truth used in training: no depth maps, ever (photos, cameras, sparse points).{range_note}
 
+Why the overrides: 160×128 crops in fp32 because a 2-core CPU does ~1.5 s a step there (bf16
+training needs the tiled conv3d workaround and was not faster); λ5 = 0 (the only VGG-16 here is HED's
+edge-tuned one and it triples the step); λ4 = 0 from random init (with the paper's λ4 and depth scale
+the network collapsed to a constant depth; even at the reduced scale the term slows the first
+hundreds of steps — the per-scene `selfsupervise` adds it back); the rate halves every 4 epochs of
+~170 samples instead of the paper's 2 epochs of DTU (which would stop learning within the budget).
+
 ## Final loss terms (mean of the last 50 logged steps, μ-weighted sums over stages)
 
 | term | value |
@@ -185,7 +192,9 @@ Ground truth used in training: no depth maps, ever (photos, cameras, sparse poin
 
 """
     if eval_md is not None and Path(eval_md).exists():
-        text += "## Evaluation (`pipelines/eval_default.py`)\n\n" + Path(eval_md).read_text()
+        text += ("## Evaluation (`pipelines/eval_default.py`)\n\nThe synthetic scenes are held out (seeds "
+                 f"{EVAL_SEEDS}, never trained on); the real scenes' photos and cameras (no depth) were "
+                 "among the training data.\n\n" + Path(eval_md).read_text())
     card = weights.parent / "MODEL_CARD.md"
     card.write_text(text)
     return card
@@ -237,6 +246,10 @@ def machine(device: str) -> str:
     if device == "cuda" and torch.cuda.is_available():
         return f"{torch.cuda.get_device_name(0)} (CUDA), torch {torch.__version__}"
     cpu = platform.processor() or platform.machine()
+    for line in Path("/proc/cpuinfo").read_text().splitlines() if Path("/proc/cpuinfo").exists() else []:
+        if line.startswith("model name"):
+            cpu = line.split(":", 1)[1].strip()
+            break
     return f"{cpu}, {os.cpu_count()} CPU cores, torch {torch.__version__}"
 
 
