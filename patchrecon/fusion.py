@@ -296,6 +296,26 @@ def _warn_fallbacks(store: MapStore) -> None:
                        len(store.no_image), ", ".join(store.no_image))
 
 
+SPARSE_SHARE = 0.01
+"""Below this mean share of kept pixels per view, fusion suggests a smaller N2."""
+
+
+def sparse_hint(shares: list[float], n2: int) -> str:
+    """A one-line suggestion when fusion kept almost nothing because N2 sources must agree.
+
+    Example:
+        >>> sparse_hint([0.002, 0.004], 4)[:40]
+        'fusion kept 0.3 % of the pixels with N2 '
+        >>> sparse_hint([0.2], 4)
+        ''
+    """
+    mean = float(np.mean(shares)) if shares else 0.0
+    if not shares or mean >= SPARSE_SHARE or n2 <= 2:
+        return ""
+    return (f"fusion kept {100 * mean:.1f} % of the pixels with N2 = {n2}: where each surface is seen by "
+            f"few views (a sparse ring of photos) try --min-consistent-views {max(2, n2 - 2)}")
+
+
 def main(conf: FusionConfig, ws: Path, overwrite: bool = False) -> Path:
     """Fuse the workspace's depth maps into ``ws/fused.ply`` (xyz + normals + rgb); returns its path."""
     ws = Workspace(ws)
@@ -308,6 +328,9 @@ def main(conf: FusionConfig, ws: Path, overwrite: bool = False) -> Path:
     shares = list(stats["kept_share"].values())
     logger.info("fused %d points from %d views (mean kept share %.2f) in %.1f s",
                 stats["points"], stats["views_fused"], float(np.mean(shares)), info["seconds"])
+    hint = sparse_hint(shares, conf.min_consistent_views)
+    if hint:
+        logger.warning(hint)
     ws.update_summary("fuse", {**stats, **info, "output": ws.fused_ply,
                                  "thresholds": _thresholds(conf)})
     ws.mark_done("fuse")
