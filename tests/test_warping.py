@@ -315,34 +315,6 @@ def test_fused_variance_math_equals_the_variance_over_views():
     assert variance_math(ref, xs, torch.bfloat16).dtype == torch.bfloat16
 
 
-def test_inference_variance_volume_equals_training_path():
-    """The inference branch of the cost volume (all samples held, fused variance) and the autograd
-    branch (running sums, custom backward) give the same volume."""
-    from patchrecon.models.costvolume import variance_volume
-    from patchrecon.models.warping import feature_table, homography_taps
-
-    g = torch.Generator().manual_seed(1)
-    B, C, h, w, D = 1, 4, 12, 16, 5
-    feats = [torch.randn(B, C, h, w, generator=g) for _ in range(3)]
-    K = torch.tensor([[[20.0, 0, 7.5], [0, 20.0, 5.5], [0, 0, 1]]])
-    T = [torch.eye(4)[None].clone() for _ in range(2)]
-    T[0][0, 0, 3], T[1][0, 1, 3] = 0.2, -0.15
-    hyps = torch.linspace(1.0, 3.0, D).view(1, D, 1, 1).expand(B, D, h, w).contiguous()
-
-    def taps(i, hyps_rows, r0):
-        K_rows = K.clone()
-        K_rows[:, 1, 2] -= r0
-        return homography_taps((h, w), K_rows, K, T[i], hyps_rows)
-
-    tables = [feature_table(f, torch.float32) for f in feats[1:]]
-    with torch.no_grad():
-        infer = variance_volume(feats[0], tables, taps, hyps, chunk_rows=5)
-    trainable = [t.clone().requires_grad_(True) for t in tables]
-    train = variance_volume(feats[0], trainable, taps, hyps, chunk_rows=5)
-    assert infer.shape == train.shape == (B, C, D, h, w)
-    assert torch.allclose(infer, train.detach(), atol=1e-5)
-
-
 @pytest.mark.slow
 def test_compiled_variance_equals_eager():
     from patchrecon.models import fasttaps

@@ -13,7 +13,7 @@ import math
 
 import torch
 
-from .fasttaps import fast_variance
+from .fasttaps import fast_variance, variance_applies
 from .warping import sample_taps, splat_taps
 
 
@@ -57,7 +57,7 @@ class _Variance(torch.autograd.Function):
         D = taps[0][0].shape[0] // (B * h * W)
         shape = (B, D, h, W, C)
         r = ref.unsqueeze(1)
-        if not any(ctx.needs_input_grad) and len(tables) > 0:  # inference: one fused pass if compiled
+        if not any(ctx.needs_input_grad) and variance_applies(B * D * h * W * C, ref.device):  # inference
             xs = [sample_taps(t, idx, wts).view(shape) for t, (idx, wts) in zip(tables, taps, strict=True)]
             var = fast_variance(r, xs, out_dtype)
             if var is not None:

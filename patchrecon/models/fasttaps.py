@@ -71,9 +71,14 @@ def variance_math(ref: torch.Tensor, xs: list[torch.Tensor], out_dtype: torch.dt
     return (sq / n - mean * mean).to(out_dtype)
 
 
+def variance_applies(elements: int, device: torch.device) -> bool:
+    """Whether ``fast_variance`` will run for a band of ``elements`` (B·D·h·W·C) on ``device``."""
+    return _STATE["enabled"] and elements >= MIN_SAMPLES and device.type == "cpu"
+
+
 def fast_variance(ref: torch.Tensor, xs: list[torch.Tensor], out_dtype: torch.dtype) -> torch.Tensor | None:
     """The compiled ``variance_math``, or None where it does not apply (caller goes eager)."""
-    if not _STATE["enabled"] or xs[0].numel() < MIN_SAMPLES or ref.device.type != "cpu" \
+    if not variance_applies(xs[0].numel(), ref.device) \
             or torch.is_grad_enabled() and any(x.requires_grad for x in (ref, *xs)):
         return None
     try:
