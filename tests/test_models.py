@@ -220,3 +220,30 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
         load_checkpoint(tmp_path / "other.pt")
     with pytest.raises(PatchreconError, match="missing.pt does not exist"):
         load_checkpoint(tmp_path / "missing.pt")
+
+
+@pytest.mark.slow
+def test_fused_inference_volume_equals_training_volume_on_a_large_sweep():
+    """Above fasttaps.MIN_SAMPLES elements the inference branch holds the samples and runs the
+    compiled variance; the autograd branch keeps running sums: same volume, also in bands."""
+    from patchrecon.models import fasttaps
+
+    g = torch.Generator().manual_seed(5)
+    B, C, H, W, D = 1, 8, 128, 128, 16
+    assert B * C * D * H * W >= fasttaps.MIN_SAMPLES
+    feats = [torch.rand(B, C, H, W, generator=g) for _ in range(3)]
+    K = torch.tensor([[[100.0, 0, 63.5], [0, 100.0, 63.5], [0, 0, 1]]])
+    T = [torch.eye(4)[None].clone() for _ in range(2)]
+    T[0][0, 0, 3], T[1][0, 1, 3] = 0.2, -0.1
+    hyps = torch.linspace(1.0, 4.0, D).view(1, D, 1, 1).expand(B, D, H, W)
+
+    def taps(i, h, r0):
+        Kr = K.clone()
+        Kr[:, 1, 2] -= r0
+        return homography_taps((H, W), Kr, K, T[i], h)
+
+    with torch.inference_mode():
+        fused = variance_volume(feats[0], [feature_table(f) for f in feats[1:]], taps, hyps, 0)
+    trainable = [feature_table(f.clone().requires_grad_()) for f in feats[1:]]
+    plain = variance_volume(feats[0], trainable, taps, hyps, 64)
+    assert fasttaps._STATE["enabled"] and torch.allclose(fused, plain.detach(), atol=1e-5)
