@@ -5,6 +5,8 @@ synthetic scenes of every preset plus the real scenes of ../shared/data, then ex
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --minutes 60            # CPU
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --minutes 9 --device cuda
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --export-only            # copy weights
+    .venv/bin/python pipelines/pretrain.py --out runs/pretrain --export-only --no-export \
+        --card runs/eval_default/eval.md                                                # card only
 
 Curriculum (recorded in the model card): one stage at a fixed crop; scenes are generated once into
 OUT/data/ (held-out evaluation scenes use other seeds, see ``EVAL_SEEDS``).
@@ -152,12 +154,6 @@ def write_card(weights: Path, eval_md: Path | None = None) -> Path:
     params = sum(v.numel() for v in ckpt["model"].values())
     terms = "\n".join(f"| {k} | {v} |" for k, v in prov.get("last_terms", {}).items()
                       if "/" not in k and k != "total") or "| – | – |"
-    range_note = ""
-    if any(d.startswith("syn_") for d in prov.get("data", [])):
-        range_note = ("\nCaveat: this run read the synthetic scenes as generated, whose per-view depth "
-                      "*ranges* "
-                      "are the min/max of the GT depth; the recipe now builds workspaces from GT cameras + "
-                      "sparse points instead (`ws_*`), so a rerun removes that.")
     text = f"""# patchrecon default checkpoint
 
 Produced by `pipelines/pretrain.py` in this repository (never edited by hand); loaded by `run`,
@@ -175,7 +171,7 @@ Produced by `pipelines/pretrain.py` in this repository (never edited by hand); l
 | data | {", ".join(prov.get("data", []))} |
 | final total loss (mean of last 50 steps) | {prov.get("last_terms", {}).get("total")} |
 
-Ground truth used in training: no depth maps, ever (photos, cameras, sparse points).{range_note}
+Ground truth used in training: no depth maps, ever (photos, cameras, sparse points).
 
 Why the overrides: 160×128 crops in fp32 because a 2-core CPU does ~1.5 s a step there (bf16
 training needs the tiled conv3d workaround and was not faster); λ5 = 0 (the only VGG-16 here is HED's

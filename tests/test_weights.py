@@ -19,11 +19,12 @@ def _sample(tmp_path, views=3, width=160, height=128, index=0):
     return ds[index]
 
 
-def _depth(model, s) -> np.ndarray:
+def _predict(model, s) -> tuple[np.ndarray, np.ndarray]:
+    """(depth, confidence) of the sample's reference view, each (H, W)."""
     with torch.inference_mode():
         out = model.eval()(s["images"][None], s["K"][None], s["cam_from_world"][None],
                            s["depth_min"].reshape(1), s["depth_max"].reshape(1))
-    return out["depth"][0].numpy()
+    return out["depth"][0].numpy(), out["confidence"][0].numpy()
 
 
 def test_default_checkpoint_is_shipped_with_provenance():
@@ -42,10 +43,7 @@ def test_default_checkpoint_gives_finite_depths_inside_the_range(tmp_path):
     assert w.source == str(DEFAULT_WEIGHTS)
     s = _sample(tmp_path)
     dmin, dmax = float(s["depth_min"]), float(s["depth_max"])
-    with torch.inference_mode():
-        out = w.model.eval()(s["images"][None], s["K"][None], s["cam_from_world"][None],
-                             s["depth_min"].reshape(1), s["depth_max"].reshape(1))
-    depth, conf = out["depth"][0].numpy(), out["confidence"][0].numpy()
+    depth, conf = _predict(w.model, s)
     assert depth.shape == (128, 160) and np.isfinite(depth).all()
     margin = 0.1 * (dmax - dmin)  # the fine stages sample around the coarse depth, a little beyond
     assert depth.min() >= dmin - margin and depth.max() <= dmax + margin
@@ -66,6 +64,6 @@ def test_default_checkpoint_follows_the_scene_unlike_random_init(tmp_path):
     def within_2pct(depth):
         return float((np.abs(depth[valid] - gt[valid]) < 0.02 * gt[valid]).mean())
 
-    trained = within_2pct(_depth(load_weights("default", ModelConfig()).model, s))
-    random = within_2pct(_depth(build_model(ModelConfig()), s))
+    trained = within_2pct(_predict(load_weights("default", ModelConfig()).model, s)[0])
+    random = within_2pct(_predict(build_model(ModelConfig()), s)[0])
     assert trained >= 0.3 and trained >= 3 * random, (trained, random)

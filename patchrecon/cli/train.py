@@ -6,15 +6,12 @@ from pathlib import Path
 
 import typer
 
-from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, apply_options, build_config
+from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
 
 DeviceOpt = typer.Option(None, "--device", help="cpu or cuda.")
 Bf16Opt = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast (where the hardware supports it).")
 SeedOpt = typer.Option(None, "--seed", help="Random seed (runs on the CPU are bit-reproducible).")
 ThreadsOpt = typer.Option(None, "--threads", help="torch threads (0: torch's default).")
-
-
-_apply = apply_options
 
 
 @app.command()
@@ -52,14 +49,12 @@ def train(
 
     if len(paths) < 2:
         raise PatchreconError("usage: patchrecon train DATA... OUT (at least one data folder, then OUT)")
-    conf = build_config(preset, config, set_)
-    _apply(conf, {"train.epochs": epochs, "train.batch_size": batch_size, "train.lr": lr,
-                  "train.lr_halve_every": lr_halve_every, "train.height": height, "train.width": width,
-                  "train.max_image_size": max_image_size, "train.num_sources": sources,
-                  "train.max_steps": max_steps, "train.max_minutes": max_minutes,
-                  "train.checkpoint_every": checkpoint_every, "train.init_weights": init_weights,
-                  "train.cam_format": cam_format, "train.num_workers": workers, "train.device": device,
-                  "train.bf16": bf16, "train.seed": seed, "train.num_threads": threads})
+    conf = build_config(preset, config, set_, {
+        "epochs": epochs, "batch_size": batch_size, "lr": lr, "lr_halve_every": lr_halve_every,
+        "height": height, "width": width, "max_image_size": max_image_size, "num_sources": sources,
+        "max_steps": max_steps, "max_minutes": max_minutes, "checkpoint_every": checkpoint_every,
+        "init_weights": init_weights, "cam_format": cam_format, "num_workers": workers, "device": device,
+        "bf16": bf16, "seed": seed, "num_threads": threads}, section="train")
     path = run_train(conf, paths[:-1], paths[-1], resume=resume)
     typer.echo(f"checkpoint: {path}")
 
@@ -88,12 +83,11 @@ def selfsupervise(
     from ..train import selfsupervise as run_selfsup
     from ..workspace import Workspace
 
-    conf = build_config(preset, config, set_)
-    _apply(conf, {"selfsup.weights": weights, "selfsup.steps": steps, "selfsup.max_minutes": max_minutes,
-                  "selfsup.lr": lr, "selfsup.height": height, "selfsup.width": width,
-                  "selfsup.max_image_size": max_image_size, "train.num_sources": sources,
-                  "train.device": device, "train.bf16": bf16, "train.seed": seed,
-                  "train.num_threads": threads})
+    conf = build_config(preset, config, set_, {
+        "selfsup.weights": weights, "selfsup.steps": steps, "selfsup.max_minutes": max_minutes,
+        "selfsup.lr": lr, "selfsup.height": height, "selfsup.width": width,
+        "selfsup.max_image_size": max_image_size, "train.num_sources": sources, "train.device": device,
+        "train.bf16": bf16, "train.seed": seed, "train.num_threads": threads})
     path = run_selfsup(conf, workspace, overwrite=overwrite)
     info = Workspace(workspace).read_summary().get("selfsupervise", {})
     if "loss_before" in info:

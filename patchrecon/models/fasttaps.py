@@ -48,12 +48,18 @@ def fast_taps(a, b, d, Hs: int, Ws: int, eps: float):
     """The compiled kernel's result, or None where it does not apply (caller goes eager)."""
     if not _STATE["enabled"] or d.numel() < MIN_SAMPLES or d.device.type != "cpu" or d.requires_grad:
         return None
+    return _compiled("fn", taps_math, "taps", a, b, d, Hs, Ws, eps)
+
+
+def _compiled(key: str, fn, what: str, *args):
+    """``fn`` compiled once (cached under ``_STATE[key]``) applied to ``args``; on any failure (no
+    compiler, unsupported platform…) one warning, None, and eager for good."""
     try:
-        if _STATE["fn"] is None:
-            _STATE["fn"] = torch.compile(taps_math, dynamic=True)
-        return _STATE["fn"](a, b, d, Hs, Ws, eps)
-    except Exception as e:  # no compiler, unsupported platform...: eager from now on
-        logger.warning(f"compiled cost-volume taps unavailable, eager instead: {type(e).__name__}: {e}")
+        if _STATE[key] is None:
+            _STATE[key] = torch.compile(fn, dynamic=True)
+        return _STATE[key](*args)
+    except Exception as e:
+        logger.warning(f"compiled cost-volume {what} unavailable, eager instead: {type(e).__name__}: {e}")
         _STATE["enabled"] = False
         return None
 
@@ -81,11 +87,4 @@ def fast_variance(ref: torch.Tensor, xs: list[torch.Tensor], out_dtype: torch.dt
     if not variance_applies(xs[0].numel(), ref.device) \
             or torch.is_grad_enabled() and any(x.requires_grad for x in (ref, *xs)):
         return None
-    try:
-        if _STATE["var"] is None:
-            _STATE["var"] = torch.compile(variance_math, dynamic=True)
-        return _STATE["var"](ref, xs, out_dtype)
-    except Exception as e:
-        logger.warning(f"compiled cost-volume variance unavailable, eager instead: {type(e).__name__}: {e}")
-        _STATE["enabled"] = False
-        return None
+    return _compiled("var", variance_math, "variance", ref, xs, out_dtype)
