@@ -221,8 +221,20 @@ class DepthConfig:
 
 @dataclass
 class FusionConfig:
-    min_consistent_views: int = 4
-    """N2: sources that must agree with a pixel's depth (paper: 4; 3 favours completeness)."""
+    min_consistent_views: int = 0
+    """N2: sources that must agree with a pixel's depth, everywhere (paper: 4; 3 favours completeness).
+    0 (default): ``rule`` decides per pixel from how many sources see it (fusion/rules.py)."""
+    rule: str = "visibility"
+    """Per-pixel N2 when ``min_consistent_views`` is 0: 'visibility' (N2 from the sources that see the
+    point), 'dynamic' (fewer views within tighter thresholds) or 'fixed'."""
+    adaptive_share: float = 0.4
+    """Visibility rule: share of the sources that see a point that must agree (10 → 4, 5 → 2)."""
+    adaptive_min: int = 2
+    """Fewest agreeing sources the adaptive rules accept."""
+    adaptive_max: int = 4
+    """Most agreeing sources the adaptive rules ask for (the paper's N2)."""
+    occlusion_margin: float = 0.05
+    """A source does not see a point whose depth there is this share behind the source's own depth."""
     max_reproj_error: float = 1.0
     """Pixels: reference → source → reference reprojection error allowed."""
     max_depth_error: float = 0.01
@@ -234,6 +246,18 @@ class FusionConfig:
     normal_radius: int = 3
     """Point normals from the reference depth map: central-difference half-width and σ of the
     Gaussian averaging of the tangents, in pixels (raw differences of noisy depths are useless)."""
+    merge: bool = True
+    """One point per surface element: the source pixels that confirm a kept pixel are merged into its
+    point (depth, colour and normal averaged; the count of views kept as the PLY property ``views``)
+    and produce no point of their own."""
+    voxel_size: float = 0.0
+    """Also merge the points within this distance (scene units; 0: off): voxel averaging, then no two
+    points closer than it survive (the one seen by more views wins)."""
+    outlier_neighbors: int = 16
+    """Statistical outlier removal (Open3D): neighbours per point (0: off)."""
+    outlier_std: float = 3.0
+    """A point is removed when its mean neighbour distance exceeds the cloud's mean by this many
+    standard deviations (conservative: 2.0 is Open3D's usual example)."""
 
 
 @dataclass

@@ -39,6 +39,8 @@ def _plane(tmp_path, **kw):
 
 
 def _fuse(ws, **kw):
+    """Per-pixel fusion by default here (no merging, no outlier removal): one point per kept pixel."""
+    kw = {"merge": False, "outlier_neighbors": 0, **kw}
     path = fusion.main(FusionConfig(**kw), ws.root, overwrite=True)
     return read_ply(path), ws.read_summary()["fuse"]
 
@@ -51,7 +53,9 @@ def test_exact_plane_is_fused_onto_the_plane(tmp_path):
     assert err.max() < 1e-3 and np.median(err) < 2e-4  # pixel footprint ≈ 0.04
     assert cloud["normals"][:, 2].min() > 0.99  # world up, toward the cameras
     expected = bench.texture(cloud["xyz"][None])[0][:, ::-1]  # BGR → RGB
-    assert np.median(np.abs(cloud["colors"].astype(int) - expected).max(1)) <= 2
+    # colours are averaged over the agreeing views, sampled bilinearly in the sources: on this
+    # texture (checks 3 px wide) that blurs them by a median 14 grey levels (observed)
+    assert np.median(np.abs(cloud["colors"].astype(int) - expected).max(1)) <= 16
     assert info["views_fused"] == 6 and info["views_missing"] == []
 
 
@@ -134,7 +138,8 @@ def test_resume_and_cli(tmp_path):
     assert cli_main(["fuse", str(ws.root), "--min-consistent-views", "2", "--max-reproj-error", "1",
                      "--max-depth-error", "0.01", "--conf-threshold", "0.5"]) == 0
     info = ws.read_summary()["fuse"]
-    assert info["thresholds"]["min_consistent_views"] == 2 and info["points"] > 20000
+    # merged by default: one point per surface element, ~ the 80x60 pixels of the plane seen by all
+    assert info["thresholds"]["min_consistent_views"] == 2 and 5000 < info["points"] < 8000
     assert {"seconds", "peak_rss_mb", "kept_share", "views_fused"} <= set(info)
     stamp = ws.fused_ply.stat().st_mtime_ns
     assert fusion.main(FusionConfig(), ws.root) == ws.fused_ply  # finished: skipped
@@ -173,3 +178,95 @@ def test_averaged_tangents_make_noisy_normals_usable():
     averaged = median_error(normals_from_depth(noisy, K, step=3, smooth=3))
     assert raw > 10 and averaged < 2, (raw, averaged)  # observed 13° and 0.7°
     assert median_error(normals_from_depth(depth, K, step=3, smooth=3)) < 0.01  # exact without noise
+
+
+def _default_fuse(ws, **kw):
+    path = fusion.main(FusionConfig(**kw), ws.root, overwrite=True)
+    return read_ply(path), ws.read_summary()["fuse"]
+
+
+def test_adaptive_rule_follows_the_views_that_see_a_point(tmp_path):
+    # 3 views on a 40° arc: every point is seen by ≤ 2 sources → the rule asks for 2, like N2 = 2
+    sparse = bench.make_workspace(tmp_path / "sparse", 3, 80, 60, arc=40, spheres=())
+    adaptive = _default_fuse(sparse, merge=False, outlier_neighbors=0)[1]
+    fixed2 = _fuse(sparse, min_consistent_views=2)[1]
+    fixed4 = _fuse(sparse, min_consistent_views=4)[1]
+    assert fixed4["points"] == 0 and adaptive["points"] == fixed2["points"] > 0.5 * 3 * 80 * 60
+    # 12 views on a 40° arc, 10 sources each: the centre of the plane is seen by all 10 → N2 = 4;
+    # corrupting 7 of a reference's sources by 3 % leaves 3 agreeing: N2 = 2 or 3 would keep it
+    dense = bench.make_workspace(tmp_path / "dense", 12, 80, 60, arc=40, spheres=())
+    from patchrecon.scene import Scene
+
+    scene = Scene.from_json(dense.scene_json)
+    for s in scene.views[0].sources[3:10]:
+        p = dense.depth_path(scene.views[s].stem)
+        write_pfm(p, read_pfm(p) * 1.03)
+    shares = {n: _fuse(dense, min_consistent_views=n)[1]["kept_share"]["view_000"] for n in (3, 4)}
+    share = _default_fuse(dense, merge=False, outlier_neighbors=0)[1]["kept_share"]["view_000"]
+    # kept only near the image border, where fewer sources see the plane (observed 0.80 / 0 / 0.20)
+    assert shares[3] > 0.5 and shares[4] < 0.05 and share < 0.4 * shares[3], (shares, share)
+
+
+def test_merge_gives_one_point_per_surface_element(tmp_path):
+    ws = bench.make_workspace(tmp_path / "ws", 10, 80, 60, arc=40, spheres=(), noise=0.001)
+    per_pixel, info_pp = _fuse(ws, min_consistent_views=2)
+    merged, info = _default_fuse(ws, min_consistent_views=2, outlier_neighbors=0)
+    assert info["points"] < 0.3 * info_pp["points"], (info["points"], info_pp["points"])  # 10 copies → ~1
+    assert merged["views"] is not None and merged["views"].min() >= 3 and np.median(merged["views"]) >= 5
+    err = bench.surface_distance(merged["xyz"], ())
+    assert np.median(err) < 1e-3  # observed 4e-4 (depth noise σ ≈ 3e-3, averaged over the views)
+    # the union of the views is still covered: every per-pixel point has a merged one within 2 footprints
+    from scipy.spatial import cKDTree
+
+    near = per_pixel["xyz"][np.linalg.norm(per_pixel["xyz"], axis=1) < 1.5]  # footprint ≈ 0.04 there
+    gap, _ = cKDTree(merged["xyz"]).query(near)
+    assert np.quantile(gap, 0.99) < 0.08, np.quantile(gap, 0.99)
+    voxel = 0.05
+    vox, info_v = _default_fuse(ws, min_consistent_views=2, outlier_neighbors=0, voxel_size=voxel)
+    nearest, _ = cKDTree(vox["xyz"]).query(vox["xyz"], k=2)
+    assert nearest[:, 1].min() >= voxel and info_v["points_after_voxel"] == info_v["points"]
+    assert vox["views"].sum() >= merged["views"].sum() * 0.5  # support is summed, not dropped wholesale
+
+
+def test_outlier_removal_drops_stray_points_and_reports_them(tmp_path):
+    from patchrecon.fusion.merge import Cloud, remove_outliers
+
+    rng = np.random.default_rng(0)
+    g = np.stack(np.meshgrid(np.linspace(0, 1, 100), np.linspace(0, 1, 100)), -1).reshape(-1, 2)
+    surface = np.c_[g, np.zeros(len(g))]
+    strays = np.c_[rng.uniform(-1, 2, (50, 2)), rng.uniform(0.3, 2, 50)]
+    xyz = np.r_[surface, strays]
+    cloud = Cloud(xyz, np.zeros((len(xyz), 3), np.float32), np.zeros((len(xyz), 3), np.float32),
+                  np.ones(len(xyz), np.int32))
+    kept, removed = remove_outliers(cloud, 16, 3.0)
+    assert np.abs(kept.xyz[:, 2]).max() < 1e-9  # every stray point is gone
+    assert removed >= 50 and removed < 50 + 0.02 * len(surface)  # and almost no surface point
+    ws = _plane(tmp_path)
+    info = _default_fuse(ws, min_consistent_views=2)[1]
+    assert info["outliers_removed"] == info["points_after_voxel"] - info["points"]
+
+
+def test_visibility_rule_needs_a_share_of_the_views_that_see_the_point():
+    from patchrecon.fusion.geometry import RoundTrip
+    from patchrecon.fusion.rules import dynamic, visibility
+
+    def trips(seen, agree):  # one pixel per column: sources that see it, sources that agree
+        n = len(seen)
+        out = []
+        for s in range(10):
+            good = np.array([s < a for a in agree])
+            sees = np.array([s < k for k in seen])
+            err = np.where(good, 0.2, np.inf).astype(np.float32)
+            out.append(RoundTrip(good, np.ones(n, np.float32), err, err * 0.01, np.zeros(n, np.int64),
+                                 np.zeros((2, n), np.float32), sees))
+        return out
+
+    conf = FusionConfig()
+    keep, agree = visibility(trips([10, 10, 5, 5, 2, 7, 7], [4, 3, 2, 1, 2, 3, 2]), conf)
+    assert keep.tolist() == [True, False, True, False, True, True, False]
+    assert agree.sum(0).tolist() == [4, 3, 2, 1, 2, 3, 2]
+    # dynamic: 2 views at 0.2 px pass (within 2/4 of 1 px); 2 views at 0.7 px do not, 4 do
+    t = trips([10] * 3, [2, 2, 4])
+    for r in t:
+        r.reproj[1:] = np.where(r.good[1:], 0.7, np.inf)
+    assert dynamic(t, conf)[0].tolist() == [True, False, True]

@@ -123,11 +123,12 @@ def _tree(points: np.ndarray) -> cKDTree:
     return cKDTree(points, balanced_tree=False, compact_nodes=False)
 
 
-def reduce_points(points: np.ndarray, density: float, seed: int = 0) -> np.ndarray:
+def reduce_points(points: np.ndarray, density: float, seed: int = 0,
+                  priority: np.ndarray | None = None) -> np.ndarray:
     """Indices of a subset in which no two points are within ``density`` (DTU's reducePts_haa).
 
-    Points are visited in a random order (``seed``); a visited point that is still present removes
-    its neighbours within ``density``. Computed exactly, in parallel rounds: a point is kept when
+    Points are visited in a random order (``seed``), or by ascending ``priority`` (N,) (ties in the
+    random order); a visited point that is still present removes its neighbours within ``density``. Computed exactly, in parallel rounds: a point is kept when
     it comes first in the order among its undecided neighbours (this equals the sequential result).
 
     Example:
@@ -142,6 +143,8 @@ def reduce_points(points: np.ndarray, density: float, seed: int = 0) -> np.ndarr
     a, b = order[pairs[:, 0]], order[pairs[:, 1]]
     rank = np.empty(n, dtype=np.int64)
     rank[np.random.default_rng(seed).permutation(n)] = np.arange(n)
+    if priority is not None:
+        rank[np.lexsort((rank, np.asarray(priority)))] = np.arange(n)
     return _greedy_by_rank(n, np.concatenate([a, b]), np.concatenate([b, a]), rank)
 
 

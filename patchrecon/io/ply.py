@@ -1,9 +1,9 @@
-"""Point-cloud PLY files: ``x y z nx ny nz red green blue`` (float32 ×6, uchar ×3), binary.
+"""Point-cloud PLY files: ``x y z nx ny nz red green blue`` (float32 ×6, uchar ×3), binary, with
+optional extra scalar properties (fusion writes ``views``, the count of views supporting a point).
 
-A small numpy writer rather than open3d, because fusion streams points to disk view by view
-(``PlyWriter.append``): the cloud is never held in memory whole, the properties are exactly the ones
-COLMAP's ``fused.ply`` has (open3d would write doubles), the file appears atomically, and fusion
-does not have to import open3d. open3d, COLMAP and MeshLab read these files.
+A small numpy writer rather than open3d, because points can be streamed to disk in parts
+(``PlyWriter.append``), the properties are exactly the ones COLMAP's ``fused.ply`` has (open3d would
+write doubles) plus the extras, and the file appears atomically. open3d, COLMAP and MeshLab read these files.
 ``read_ply`` reads the vertex element of binary or ASCII PLY files (also those open3d writes).
 """
 
@@ -29,12 +29,13 @@ _PLY_TYPES = {
 }
 
 
-def _vertex_dtype(normals: bool, colors: bool) -> np.dtype:
+def _vertex_dtype(normals: bool, colors: bool, extras: dict[str, str] | None = None) -> np.dtype:
     fields = [(n, "<f4") for n in ("x", "y", "z")]
     if normals:
         fields += [(n, "<f4") for n in ("nx", "ny", "nz")]
     if colors:
         fields += [(n, "u1") for n in ("red", "green", "blue")]
+    fields += [(n, np.dtype(t).newbyteorder("<").str) for n, t in (extras or {}).items()]
     return np.dtype(fields)
 
 
@@ -51,9 +52,12 @@ class PlyWriter:
         ((3, 3), 3)
     """
 
-    def __init__(self, path: Path, normals: bool = True, colors: bool = True):
+    def __init__(self, path: Path, normals: bool = True, colors: bool = True,
+                 extras: dict[str, str] | None = None):
+        """``extras``: more scalar properties after the colours, name → numpy type ('u1', 'f4'...)."""
         self.path = Path(path)
-        self.dtype = _vertex_dtype(normals, colors)
+        self.extras = dict(extras or {})
+        self.dtype = _vertex_dtype(normals, colors, self.extras)
         self.normals, self.colors = normals, colors
         self.count = 0
         self._body = None
@@ -64,8 +68,8 @@ class PlyWriter:
         return self
 
     def append(self, xyz: np.ndarray, normals: np.ndarray | None = None,
-               colors: np.ndarray | None = None) -> None:
-        """Add points: xyz (N, 3); normals (N, 3); colors (N, 3) in 0..255."""
+               colors: np.ndarray | None = None, **extras: np.ndarray) -> None:
+        """Add points: xyz (N, 3); normals (N, 3); colors (N, 3) in 0..255; each extra (N,)."""
         xyz = np.asarray(xyz).reshape(-1, 3)
         rec = np.empty(len(xyz), self.dtype)
         for i, n in enumerate("xyz"):
@@ -78,6 +82,8 @@ class PlyWriter:
             col = np.clip(np.rint(np.asarray(colors, dtype=np.float32).reshape(-1, 3)), 0, 255)
             for i, n in enumerate(("red", "green", "blue")):
                 rec[n] = col[:, i]
+        for n in self.extras:
+            rec[n] = np.asarray(extras[n]).reshape(-1)
         self._body.write(rec.tobytes())
         self.count += len(rec)
 
@@ -100,7 +106,7 @@ class PlyWriter:
 
 
 def _header(dtype: np.dtype, count: int) -> bytes:
-    names = {"<f4": "float", "|u1": "uchar"}
+    names = {"<f4": "float", "|u1": "uchar", "<u2": "ushort", "<i4": "int", "<u4": "uint", "<f8": "double"}
     props = "".join(f"property {names[dtype[n].str]} {n}\n" for n in dtype.names)
     return (f"ply\nformat binary_little_endian 1.0\ncomment written by patchrecon\n"
             f"element vertex {count}\n{props}end_header\n").encode("ascii")
@@ -117,7 +123,8 @@ def read_ply(path: Path, max_points: int | None = None) -> dict:
     """Read the vertices of a PLY file, optionally only ``max_points`` of them (evenly strided).
 
     Returns ``{"xyz": (N, 3) float64, "normals": (N, 3) float64 or None,
-    "colors": (N, 3) uint8 or None, "count": vertices in the file}`` (float colours in [0, 1] are
+    "colors": (N, 3) uint8 or None, "views": (N,) int64 or None (fusion's count of supporting
+    views), "count": vertices in the file}`` (float colours in [0, 1] are
     scaled to 0..255). Binary files are read in chunks, so a subsample of a cloud larger than the
     memory costs only the subsample.
     """
@@ -205,4 +212,5 @@ def _unpack(v: np.ndarray) -> dict:
         colors = colors * 255.0
     if colors is not None:
         colors = np.clip(np.rint(colors), 0, 255).astype(np.uint8)
-    return {"xyz": xyz, "normals": stack(("nx", "ny", "nz")), "colors": colors}
+    views = v["views"].astype(np.int64) if "views" in names else None
+    return {"xyz": xyz, "normals": stack(("nx", "ny", "nz")), "colors": colors, "views": views}
