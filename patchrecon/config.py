@@ -38,8 +38,30 @@ class SfMConfig:
     """SIFT peak threshold on the known-camera path (denser features than the 0.0067 default)."""
     known_first_octave: int = -1
     """SIFT first octave on the known-camera path (-1 upsamples: more small-scale features)."""
+    known_pair_selection: str = "frustum"
+    """Known cameras: which photo pairs are matched. 'frustum': pairs whose view frusta overlap, from the
+    poses alone (``known_max_pair_angle``, ``known_min_overlap``, ``known_max_pairs_per_image``; any set
+    size); 'matcher': the pairs of ``matcher`` (exhaustive up to ``exhaustive_max_images``, then
+    spatial or sequential)."""
+    known_max_pair_angle: float = 60.0
+    """'frustum': largest angle in degrees between the optical axes of a matched pair."""
+    known_min_overlap: float = 0.1
+    """'frustum': smallest mean share of each camera's frustum, sampled at 0.5–2× the scene depth,
+    that the other camera sees."""
+    known_max_pairs_per_image: int = 10
+    """'frustum': each photo keeps its this many best-overlapping pairs (0: every pair that passes);
+    a pair stays when either photo keeps it."""
+    known_matching: str = "epipolar"
+    """Known cameras: how a pair is matched. 'epipolar': SIFT descriptors compared only between
+    keypoints within ``known_max_epipolar_error`` of each other's epipolar line (from the known poses)
+    and in front of both cameras, then pycolmap's ratio test and cross check among those; no RANSAC.
+    'pycolmap': pycolmap's matching and RANSAC verification, then its guided re-matching with the
+    estimated geometry if ``known_guided_matching`` (fountain-P11 at 800 px: 183 s instead of 13 s)."""
+    known_max_epipolar_error: float = 4.0
+    """'epipolar': largest distance in pixels (at the photos' resolution) of a match from its epipolar
+    line, in both photos (pycolmap's guided matching uses its 4 px RANSAC threshold)."""
     known_guided_matching: bool = True
-    """Guided matching on the known-camera path."""
+    """'pycolmap' known-camera matching: guided re-matching after RANSAC."""
     first_octave: int = -1
     """SIFT first octave for SfM (-1: pycolmap's default, the image is upsampled once; 0: none)."""
     upsample_max_size: int = 1600
@@ -270,6 +292,12 @@ class MeshConfig:
     """Crop the mesh to the (slightly enlarged) bounding box of the fused points."""
     crop_margin: float = 0.05
     """Enlargement of that box (share of its size per side); the box spans the 0.1–99.9 % quantiles."""
+    trim_distance: float = 4.0
+    """Vertices farther than this many point spacings (median nearest-neighbour distance of the cloud)
+    from every fused point are removed: the skirt and the bubble Poisson closes open scenes with
+    (0: off)."""
+    min_views: int = 1
+    """Vertices inside fewer camera frusta (in front, inside the image) than this are removed (0: off)."""
     min_points: int = 100
     """Fewer fused points than this is an error (nothing to mesh)."""
     max_points: int = 3_000_000

@@ -1,9 +1,10 @@
 """Poisson surface reconstruction of the fused cloud (Open3D), density trimming, cropping.
 
 ``fused.ply`` → screened Poisson (octree ``depth``) → vertices with a Poisson density below the
-``density_quantile`` removed (they are the extrapolated "balloon" far from the points) → optionally
-cropped to the enlarged robust bounding box of the points → ``mesh.ply`` (colours interpolated from
-the points). A cloud without normals gets them estimated and oriented toward the nearest camera of
+``density_quantile`` removed → vertices farther than ``trim_distance`` point spacings from every
+point removed (the extrapolated "balloon" and skirt of open scenes) → vertices seen by fewer than
+``min_views`` cameras removed → optionally cropped to the enlarged robust bounding box of the points
+→ ``mesh.ply`` (colours interpolated from the points). A cloud without normals gets them estimated and oriented toward the nearest camera of
 ``scene.json`` (or, without one, made consistent and pointing away from the centroid).
 """
 
@@ -93,11 +94,56 @@ def crop_to_points(mesh, points: np.ndarray, margin: float = 0.05):
     return mesh.crop(o3d.geometry.AxisAlignedBoundingBox(lo - pad, hi + pad))
 
 
-def build_mesh(pcd, conf: MeshConfig, centers: np.ndarray | None = None):
-    """The whole recipe on an Open3D cloud: normals if missing, Poisson, trimming, cropping."""
+def point_spacing(points: np.ndarray, sample: int = 20000) -> float:
+    """Median nearest-neighbour distance of points (N, 3) (on an even subsample of the queries).
+
+    Example:
+        >>> round(point_spacing(np.c_[np.arange(10.0), np.zeros(10), np.zeros(10)]), 6)
+        1.0
+    """
+    from scipy.spatial import cKDTree
+
+    queries = points[:: max(1, len(points) // sample)]
+    d, _ = cKDTree(points).query(queries, k=2)
+    return float(np.median(d[:, 1]))
+
+
+def trim_far_vertices(mesh, points: np.ndarray, max_distance: float):
+    """Remove the vertices farther than ``max_distance`` from every point (N, 3); returns the mesh."""
+    from scipy.spatial import cKDTree
+
+    verts = np.asarray(mesh.vertices)
+    if max_distance <= 0 or len(verts) == 0:
+        return mesh
+    d, _ = cKDTree(points).query(verts, distance_upper_bound=max_distance)
+    mesh.remove_vertices_by_mask(~np.isfinite(d))
+    return mesh
+
+
+def views_seeing(points: np.ndarray, cameras: list) -> np.ndarray:
+    """(N,) int: how many cameras (scene Views) have points (N, 3) in front and inside the image."""
+    count = np.zeros(len(points), np.int64)
+    for v in cameras:
+        X = points @ v.R.T + v.t
+        with np.errstate(divide="ignore", invalid="ignore"):
+            u = (v.K[0, 0] * X[:, 0] + v.K[0, 1] * X[:, 1]) / X[:, 2] + v.K[0, 2]
+            w = v.K[1, 1] * X[:, 1] / X[:, 2] + v.K[1, 2]
+            count += (X[:, 2] > 0) & (u >= -0.5) & (u <= v.width - 0.5) & (w >= -0.5) & (w <= v.height - 0.5)
+    return count
+
+
+def build_mesh(pcd, conf: MeshConfig, centers: np.ndarray | None = None, cameras: list | None = None):
+    """The whole recipe on an Open3D cloud: normals if missing, Poisson, trimming, cropping.
+
+    ``cameras``: scene Views for the view-volume crop (``min_views``); none: no such crop."""
     if ensure_normals(pcd, centers):
         logger.warning("the cloud has no normals: estimated them (30 neighbours) for Poisson")
     mesh = poisson_mesh(pcd, conf.depth, conf.density_quantile)
+    points = np.asarray(pcd.points)
+    if conf.trim_distance > 0 and len(points) > 1:
+        mesh = trim_far_vertices(mesh, points, conf.trim_distance * point_spacing(points))
+    if cameras and conf.min_views > 0:
+        mesh.remove_vertices_by_mask(views_seeing(np.asarray(mesh.vertices), cameras) < conf.min_views)
     if conf.crop_to_sparse:
         mesh = crop_to_points(mesh, np.asarray(pcd.points), conf.crop_margin)
     mesh.remove_unreferenced_vertices()
@@ -105,12 +151,12 @@ def build_mesh(pcd, conf: MeshConfig, centers: np.ndarray | None = None):
     return mesh
 
 
-def _camera_centers(ws: Workspace) -> np.ndarray | None:
+def _cameras(ws: Workspace) -> list:
     if not ws.scene_json.exists():
-        return None
+        return []
     from .scene import Scene
 
-    return np.array([v.center for v in Scene.from_json(ws.scene_json).views])
+    return Scene.from_json(ws.scene_json).views
 
 
 def main(conf: MeshConfig, ws: Path, overwrite: bool = False) -> Path:
@@ -122,7 +168,8 @@ def main(conf: MeshConfig, ws: Path, overwrite: bool = False) -> Path:
         return ws.mesh_ply
     with timed() as info:
         pcd = load_cloud(ws.fused_ply, conf)
-        mesh = build_mesh(pcd, conf, _camera_centers(ws))
+        cams = _cameras(ws)
+        mesh = build_mesh(pcd, conf, np.array([v.center for v in cams]) if cams else None, cams)
         if len(mesh.triangles) == 0:
             raise PatchreconError("Poisson produced an empty mesh (try a lower --density-quantile)")
         with atomic_path(ws.mesh_ply) as tmp:

@@ -1,6 +1,7 @@
 """Poisson meshing of clouds sampled on a sphere."""
 
 import numpy as np
+import open3d as o3d
 import pytest
 
 from patchrecon import mesh
@@ -10,8 +11,6 @@ from patchrecon.errors import PatchreconError
 from patchrecon.io.ply import read_ply, write_ply
 from patchrecon.scene import Scene, View
 from patchrecon.workspace import Workspace
-
-o3d = pytest.importorskip("open3d")
 
 
 def _sphere(n=3000, seed=0):
@@ -57,7 +56,7 @@ def test_cloud_without_normals_gets_them_toward_the_cameras(tmp_path):
     _cameras(ws)
     write_ply(ws.fused_ply, _sphere())
     assert read_ply(ws.fused_ply)["normals"] is None
-    mesh.main(MeshConfig(depth=6), tmp_path)
+    mesh.main(MeshConfig(depth=6, min_views=0), tmp_path)  # K = I: the cameras see nothing
     _, err, cos = _radial(ws.mesh_ply)
     assert err.max() < 0.02 and np.median(cos) > 0.99
 
@@ -69,8 +68,9 @@ def test_density_trimming_and_cropping_remove_the_balloon(tmp_path):
     pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
     pcd.normals = o3d.utility.Vector3dVector(p)
     raw = mesh.build_mesh(o3d.geometry.PointCloud(pcd), MeshConfig(depth=6, density_quantile=0,
-                                                                    crop_to_sparse=False))
-    cut = mesh.build_mesh(o3d.geometry.PointCloud(pcd), MeshConfig(depth=6, density_quantile=0.1))
+                                                                    crop_to_sparse=False, trim_distance=0))
+    cut = mesh.build_mesh(o3d.geometry.PointCloud(pcd), MeshConfig(depth=6, density_quantile=0.1,
+                                                                    trim_distance=0))
     far = [np.abs(np.linalg.norm(np.asarray(m.vertices), axis=1) - 1).max() for m in (raw, cut)]
     assert far[0] > 0.1 and far[1] < 0.05, far
     assert np.asarray(cut.vertices)[:, 2].min() > -0.06  # inside the box enlarged by 5 %
@@ -84,3 +84,23 @@ def test_missing_or_tiny_cloud_is_a_user_error(tmp_path):
         mesh.main(MeshConfig(), tmp_path)
     assert cli_main(["mesh", str(tmp_path)]) == 1
     assert not Workspace(tmp_path).mesh_ply.exists()
+
+
+def test_distance_trimming_and_view_crop_remove_the_skirt(tmp_path):
+    p = _sphere(4000)
+    p = p[p[:, 2] > 0]  # an open hemisphere: Poisson closes it far from the points
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    pcd.normals = o3d.utility.Vector3dVector(p)
+    conf = MeshConfig(depth=6, density_quantile=0, crop_to_sparse=False)
+    trimmed = mesh.build_mesh(o3d.geometry.PointCloud(pcd), conf)
+    r = np.linalg.norm(np.asarray(trimmed.vertices), axis=1)
+    assert np.abs(r - 1).max() < 0.08 and np.asarray(trimmed.vertices)[:, 2].min() > -0.1  # observed 0.054
+    assert len(trimmed.triangles) > 1000
+    # one camera looking down at the hemisphere from +x: only the part it sees survives
+    from patchrecon.synthetic.cameras import look_at
+
+    E = look_at(np.array([3.0, 0, 0.5]), np.array([0.0, 0, 0.5]))
+    cam = View("a.png", 100, 100, np.array([[200.0, 0, 49.5], [0, 200, 49.5], [0, 0, 1]]), E)  # ±14°
+    seen = mesh.build_mesh(o3d.geometry.PointCloud(pcd), conf, cameras=[cam])
+    v = np.asarray(seen.vertices)
+    assert len(v) < 0.8 * len(trimmed.vertices) and (mesh.views_seeing(v, [cam]) == 1).all()
