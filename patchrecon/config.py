@@ -249,8 +249,10 @@ class FusionConfig:
     rule: str = "visibility"
     """Per-pixel N2 when ``min_consistent_views`` is 0: 'visibility' (N2 from the sources that see the
     point), 'dynamic' (fewer views within tighter thresholds) or 'fixed'."""
-    adaptive_share: float = 0.4
-    """Visibility rule: share of the sources that see a point that must agree (10 → 4, 5 → 2)."""
+    adaptive_share: float = 0.25
+    """Visibility rule: share of the sources that see a point that must agree (≤ 8 → 2, 9–12 → 3,
+    13+ → 4). Measured on 9 synthetic presets (seed 11, 12 views): mean F@2 0.25 ≥ 0.3 > 0.4; at 0.25
+    within 0.01 of the best fixed N2 on every preset (fusion_study.py; the note of issue 10)."""
     adaptive_min: int = 2
     """Fewest agreeing sources the adaptive rules accept."""
     adaptive_max: int = 4
@@ -272,6 +274,10 @@ class FusionConfig:
     """One point per surface element: the source pixels that confirm a kept pixel are merged into its
     point (depth, colour and normal averaged; the count of views kept as the PLY property ``views``)
     and produce no point of their own."""
+    merge_finer: float = 0.8
+    """A source pixel is merged into the reference's point only when the source sees the surface no
+    finer than this share of the reference's pixel size (depth / focal length); a source that sees it
+    finer keeps its own pixels, so the cloud's density follows the finest view (0: merge all)."""
     voxel_size: float = 0.0
     """Also merge the points within this distance (scene units; 0: off): voxel averaging, then no two
     points closer than it survive (the one seen by more views wins)."""

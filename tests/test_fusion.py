@@ -192,19 +192,19 @@ def test_adaptive_rule_follows_the_views_that_see_a_point(tmp_path):
     fixed2 = _fuse(sparse, min_consistent_views=2)[1]
     fixed4 = _fuse(sparse, min_consistent_views=4)[1]
     assert fixed4["points"] == 0 and adaptive["points"] == fixed2["points"] > 0.5 * 3 * 80 * 60
-    # 12 views on a 40° arc, 10 sources each: the centre of the plane is seen by all 10 → N2 = 4;
-    # corrupting 7 of a reference's sources by 3 % leaves 3 agreeing: N2 = 2 or 3 would keep it
+    # 12 views on a 40° arc, 10 sources each: the centre of the plane is seen by all 10 → N2 = 3;
+    # corrupting 8 of a reference's sources by 3 % leaves 2 agreeing: N2 = 2 would keep it
     dense = bench.make_workspace(tmp_path / "dense", 12, 80, 60, arc=40, spheres=())
     from patchrecon.scene import Scene
 
     scene = Scene.from_json(dense.scene_json)
-    for s in scene.views[0].sources[3:10]:
+    for s in scene.views[0].sources[2:10]:
         p = dense.depth_path(scene.views[s].stem)
         write_pfm(p, read_pfm(p) * 1.03)
-    shares = {n: _fuse(dense, min_consistent_views=n)[1]["kept_share"]["view_000"] for n in (3, 4)}
+    shares = {n: _fuse(dense, min_consistent_views=n)[1]["kept_share"]["view_000"] for n in (2, 3)}
     share = _default_fuse(dense, merge=False, outlier_neighbors=0)[1]["kept_share"]["view_000"]
-    # kept only near the image border, where fewer sources see the plane (observed 0.80 / 0 / 0.20)
-    assert shares[3] > 0.5 and shares[4] < 0.05 and share < 0.4 * shares[3], (shares, share)
+    # kept only near the image border, where fewer sources see the plane
+    assert shares[2] > 0.5 and shares[3] < 0.05 and share < 0.4 * shares[2], (shares, share)
 
 
 def test_merge_gives_one_point_per_surface_element(tmp_path):
@@ -258,13 +258,15 @@ def test_visibility_rule_needs_a_share_of_the_views_that_see_the_point():
             sees = np.array([s < k for k in seen])
             err = np.where(good, 0.2, np.inf).astype(np.float32)
             out.append(RoundTrip(good, np.ones(n, np.float32), err, err * 0.01, np.zeros(n, np.int64),
-                                 np.zeros((2, n), np.float32), sees))
+                                 np.zeros((2, n), np.float32), np.ones(n, np.float32), sees))
         return out
 
-    conf = FusionConfig()
+    conf = FusionConfig(adaptive_share=0.4)  # 10 seen → 4, 7 → 3, 5 → 2
     keep, agree = visibility(trips([10, 10, 5, 5, 2, 7, 7], [4, 3, 2, 1, 2, 3, 2]), conf)
     assert keep.tolist() == [True, False, True, False, True, True, False]
     assert agree.sum(0).tolist() == [4, 3, 2, 1, 2, 3, 2]
+    keep, _ = visibility(trips([10, 10, 8, 9], [3, 2, 2, 2]), FusionConfig())  # 10 → 3, 8 → 2, 9 → 3
+    assert keep.tolist() == [True, False, True, False]
     # dynamic: 2 views at 0.2 px pass (within 2/4 of 1 px); 2 views at 0.7 px do not, 4 do
     t = trips([10] * 3, [2, 2, 4])
     for r in t:

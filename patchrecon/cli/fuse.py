@@ -17,7 +17,7 @@ def fuse(
     workspace: Path = typer.Argument(..., help="Workspace with scene.json and depth/ maps."),
     min_consistent_views: int = typer.Option(
         None, "--min-consistent-views",
-        help=f"N2: sources that must agree ({_D.min_consistent_views}; 3 favours completeness)."),
+        help="N2: sources that must agree, everywhere (default: per pixel, from how many sources see it)."),
     max_reproj_error: float = typer.Option(
         None, "--max-reproj-error", help=f"Round-trip error in pixels ({_D.max_reproj_error:g})."),
     max_depth_error: float = typer.Option(

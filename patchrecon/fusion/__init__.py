@@ -92,21 +92,23 @@ def _fuse_chunk(store: MapStore, i: int, K: np.ndarray, depth: np.ndarray, idx: 
     else:
         keep, agree = np.zeros(len(idx), bool), np.zeros((0, len(idx)), bool)
     agree = agree[:, keep]
-    trips_k = [(s, t.depth[keep], t.pixel[keep], t.uv[:, keep]) for s, t in zip(sources, trips, strict=True)]
     ref_idx, P = idx[keep], P[:, keep]
+    ref_footprint = P[2] / np.float32(np.sqrt(abs(K[0, 0] * K[1, 1])))
+    trips_k = [(s, t.depth[keep], t.pixel[keep], t.uv[:, keep],
+                t.footprint[keep] >= conf.merge_finer * ref_footprint) for s, t in zip(sources, trips, strict=True)]
     count = np.ones(len(ref_idx), np.int32)
     depth_sum = P[2].astype(np.float64)
     colors = store.colors(i)[ref_idx].astype(np.float32)
     normals = store.normals(i)[ref_idx].copy()
-    for (s, d_back, pix, uv), a in zip(trips_k, agree, strict=True):
+    for (s, d_back, pix, uv, coarser), a in zip(trips_k, agree, strict=True):
         if not a.any():
             continue
         count += a
         depth_sum += np.where(a, d_back, 0)
         colors[a] += sample_colors(store.colors(s.index), s.depth.shape, uv[0, a], uv[1, a])
         normals[a] += store.normals(s.index)[pix[a]]
-        if consumed is not None:
-            consumed[s.index][pix[a]] = True
+        if consumed is not None:  # a source that sees the surface finer keeps its own, denser points
+            consumed[s.index][pix[a & coarser]] = True
     fused = (depth_sum / count).astype(np.float32)
     P = P * (fused / np.maximum(P[2], 1e-12))[None]
     return _to_world(store.scene.views[i], P, normals, colors / count[:, None], count), ref_idx

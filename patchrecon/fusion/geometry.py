@@ -142,6 +142,9 @@ class RoundTrip:
     """int64: flat index of the nearest source pixel (−1 outside the source image)."""
     uv: np.ndarray
     """(2, N) float32: where the point lands in the source (NaN behind it)."""
+    footprint: np.ndarray
+    """float32: the point's depth in the source over the source's focal length (the size of a source
+    pixel on a fronto-parallel surface there)."""
     sees: np.ndarray
     """bool: the point is in front of the source, inside its image and its depth range, and not
     hidden behind the source's own depth by more than the occlusion margin."""
@@ -174,7 +177,8 @@ def round_trip(P_ref: np.ndarray, u_ref: np.ndarray, v_ref: np.ndarray, K_ref: n
     rel = np.where(ok, np.nan_to_num(rel, nan=np.inf), np.inf).astype(np.float32)
     good = (reproj < max_reproj_error) & (rel < max_depth_error)
     d_back = np.where(good, B[2], 0).astype(np.float32)
-    return RoundTrip(good, d_back, reproj, rel, pixel, np.stack([us, vs]), sees)
+    footprint = z_src / np.float32(np.sqrt(abs(src.K[0, 0] * src.K[1, 1])))
+    return RoundTrip(good, d_back, reproj, rel, pixel, np.stack([us, vs]), footprint, sees)
 
 
 def check_source(P_ref: np.ndarray, u_ref: np.ndarray, v_ref: np.ndarray, depth_src: np.ndarray,

@@ -6,8 +6,9 @@ kept and which sources agree with each (their depths, colours and normals are av
 - ``fixed``: the paper's N2 — at least ``min_consistent_views`` sources agree, everywhere.
 - ``visibility`` (default): N2 follows how many sources *see* the point (in front, inside the image
   and the depth range, not hidden behind the source's own depth): need =
-  clip(ceil(adaptive_share · seen), adaptive_min, adaptive_max). With the defaults (0.4, 2, 4):
-  ten sources that see it → 4 (the paper's N2), seven → 3, five or fewer → 2 (a sparse ring).
+  clip(ceil(adaptive_share · seen), adaptive_min, adaptive_max). With the defaults (0.25, 2, 4):
+  eight or fewer sources that see it → 2 (a sparse ring), 9–12 → 3, 13 or more → 4 (the paper's N2).
+  A share of 0.4 (ten → 4, as the paper on DTU) measured lower F@2 on every orbit preset here.
 - ``dynamic`` (D2HC-RMVSNet / Vis-MVSNet style): n agreeing sources suffice when they agree within
   n / adaptive_max of both thresholds, for some n in [adaptive_min, adaptive_max] — two views must
   agree tightly, four may agree loosely.
@@ -42,8 +43,10 @@ def needed_views(seen: np.ndarray, conf: FusionConfig) -> np.ndarray:
     """(N,) int: agreeing sources needed by pixels seen by ``seen`` (N,) sources (visibility rule).
 
     Example:
-        >>> needed_views(np.array([1, 3, 5, 6, 7, 9, 10, 20]), FusionConfig()).tolist()
+        >>> needed_views(np.array([1, 3, 5, 6, 7, 9, 10, 20]), FusionConfig(adaptive_share=0.4)).tolist()
         [2, 2, 2, 3, 3, 4, 4, 4]
+        >>> needed_views(np.array([2, 8, 9, 12, 13]), FusionConfig()).tolist()
+        [2, 2, 3, 3, 4]
     """
     need = np.ceil(conf.adaptive_share * seen - 1e-6).astype(np.int64)
     return np.clip(need, conf.adaptive_min, conf.adaptive_max)
