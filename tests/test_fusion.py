@@ -272,3 +272,19 @@ def test_visibility_rule_needs_a_share_of_the_views_that_see_the_point():
     for r in t:
         r.reproj[1:] = np.where(r.good[1:], 0.7, np.inf)
     assert dynamic(t, conf)[0].tolist() == [True, False, True]
+
+
+def test_validated_depth_maps_are_the_kept_pixels_with_their_support(tmp_path):
+    from patchrecon.fusion.store import MapStore
+    from patchrecon.scene import Scene
+
+    ws = bench.make_workspace(tmp_path / "ws", 6, 80, 60, arc=40, spheres=(), noise=0.002)
+    scene = Scene.from_json(ws.scene_json)
+    store = MapStore(ws, scene)
+    depth, views = fusion.validated_depth(store, 0, scene.views[0].sources, FusionConfig(min_consistent_views=2))
+    gt, _ = bench.render_depth(scene.views[0].K, scene.views[0].cam_from_world, 80, 60, ())
+    kept = depth > 0
+    assert kept.mean() > 0.8 and (views[kept] >= 3).all() and (views[~kept] == 0).all()
+    raw = np.abs(read_pfm(ws.depth_path("view_000"))[kept] / gt[kept] - 1)
+    fused = np.abs(depth[kept] / gt[kept] - 1)
+    assert np.median(fused) < 0.7 * np.median(raw)  # averaged over the agreeing views

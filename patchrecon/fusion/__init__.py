@@ -45,7 +45,7 @@ from .rules import get_rule, min_views
 from .store import MapStore, view_K
 
 __all__ = ["MapStore", "check_source", "fuse_scene", "fuse_view", "main", "relative_pose",
-           "sample_bilinear", "sparse_hint"]
+           "sample_bilinear", "sparse_hint", "validated_depth"]
 
 CHUNK = 1 << 19
 """Reference pixels processed at once (bounds the temporaries to ~100 MB with ten sources)."""
@@ -73,6 +73,21 @@ def fuse_view(store: MapStore, i: int, sources: list[int], conf: FusionConfig,
         kept[keep_idx] = True
         parts.append(part)
     return Cloud.concat(parts), kept
+
+
+def validated_depth(store: MapStore, i: int, sources: list[int],
+                    conf: FusionConfig) -> tuple[np.ndarray, np.ndarray]:
+    """Fusion's verdict on view ``i`` as maps: (fused depth (H, W) float32, 0 where not kept;
+    supporting views (H, W) int32, the reference included, 0 where not kept). No merging: every
+    pixel that passes the rule is in it (pseudo-labels for self-training)."""
+    view, depth = store.scene.views[i], store.depth(i)
+    cloud, kept = fuse_view(store, i, sources, conf, consumed=None)
+    out_d = np.zeros(depth.size, np.float32)
+    out_v = np.zeros(depth.size, np.int32)
+    z = (cloud.xyz @ view.R.T + view.t)[:, 2]
+    out_d[kept] = z
+    out_v[kept] = cloud.views
+    return out_d.reshape(depth.shape), out_v.reshape(depth.shape)
 
 
 def _source(store: MapStore, s: int, ref) -> Source:
