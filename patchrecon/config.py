@@ -43,12 +43,12 @@ class SfMConfig:
     poses alone (``known_max_pair_angle``, ``known_min_overlap``, ``known_max_pairs_per_image``; any set
     size); 'matcher': the pairs of ``matcher`` (exhaustive up to ``exhaustive_max_images``, then
     spatial or sequential)."""
-    known_max_pair_angle: float = 60.0
+    known_max_pair_angle: float = 75.0
     """'frustum': largest angle in degrees between the optical axes of a matched pair."""
     known_min_overlap: float = 0.1
     """'frustum': smallest mean share of each camera's frustum, sampled at 0.5–2× the scene depth,
     that the other camera sees."""
-    known_max_pairs_per_image: int = 10
+    known_max_pairs_per_image: int = 20
     """'frustum': each photo keeps its this many best-overlapping pairs (0: every pair that passes);
     a pair stays when either photo keeps it."""
     known_matching: str = "epipolar"
@@ -56,7 +56,8 @@ class SfMConfig:
     keypoints within ``known_max_epipolar_error`` of each other's epipolar line (from the known poses)
     and in front of both cameras, then pycolmap's ratio test and cross check among those; no RANSAC.
     'pycolmap': pycolmap's matching and RANSAC verification, then its guided re-matching with the
-    estimated geometry if ``known_guided_matching`` (fountain-P11 at 800 px: 183 s instead of 13 s)."""
+    estimated geometry if ``known_guided_matching`` (the path before; its CPU guided matching compares
+    every descriptor pair: about 15× slower per pair)."""
     known_max_epipolar_error: float = 4.0
     """'epipolar': largest distance in pixels (at the photos' resolution) of a match from its epipolar
     line, in both photos (pycolmap's guided matching uses its 4 px RANSAC threshold)."""

@@ -20,6 +20,10 @@ from .progress import StageProgress
 
 SPATIAL_MIN_GPS_SHARE = 0.5
 """'auto' matching picks the spatial matcher for large sets where at least this share has GPS."""
+KNOWN_PAIR_SELECTIONS = ("frustum", "matcher")
+"""``SfMConfig.known_pair_selection`` values (pairs.py; the pycolmap matcher's own pairs)."""
+KNOWN_MATCHINGS = ("epipolar", "pycolmap")
+"""``SfMConfig.known_matching`` values (known.py's epipolar matcher; pycolmap's match + RANSAC)."""
 
 
 def redirect_pycolmap_log(logs_dir: Path) -> None:
@@ -36,6 +40,8 @@ def check_config(conf: SfMConfig) -> None:
     """Unknown matcher, mapper or camera model names fail before any work (one line each)."""
     _choice("matcher", conf.matcher, ["auto", *MATCHERS])
     _choice("mapper", conf.mapper, list(MAPPERS))
+    _choice("known-camera pair selection", conf.known_pair_selection, list(KNOWN_PAIR_SELECTIONS))
+    _choice("known-camera matching", conf.known_matching, list(KNOWN_MATCHINGS))
     models = [m for m in pycolmap.CameraModelId.__members__ if m != "INVALID"]
     _choice("camera model", conf.camera_model, models)
 
@@ -150,18 +156,54 @@ def _spatial(db: Path, mopts, conf: SfMConfig) -> None:
 MATCHERS = {"exhaustive": _exhaustive, "sequential": _sequential, "spatial": _spatial}
 
 
+def _matching_options(conf: SfMConfig, guided: bool) -> pycolmap.FeatureMatchingOptions:
+    mopts = pycolmap.FeatureMatchingOptions()
+    mopts.num_threads = conf.num_threads
+    mopts.use_gpu = False
+    mopts.guided_matching = guided
+    return mopts
+
+
 def match(db: Path, conf: SfMConfig, progress: StageProgress, guided: bool = False) -> str:
     """Match and verify features in ``db``; returns the matcher used."""
     with pycolmap.Database.open(db) as d:
         num_images, num_gps = d.num_images(), d.num_pose_priors()
     name = choose_matcher(conf, num_images, num_gps)
-    mopts = pycolmap.FeatureMatchingOptions()
-    mopts.num_threads = conf.num_threads
-    mopts.use_gpu = False
-    mopts.guided_matching = guided
     with progress.task(f"matching features ({name})"):
-        MATCHERS[name](db, mopts, conf)
+        MATCHERS[name](db, _matching_options(conf, guided), conf)
     return name
+
+
+def matcher_pairs(db: Path, conf: SfMConfig) -> tuple[list[tuple[int, int]], str]:
+    """The image-id pairs the configured pycolmap matcher (``choose_matcher``) would match, and its name."""
+    with pycolmap.Database.open(db) as d:
+        name = choose_matcher(conf, d.num_images(), d.num_pose_priors())
+        generator = PAIR_GENERATORS[name](_pairing_options(name, conf), d)
+        return [(int(a), int(b)) for a, b in generator.all_pairs()], name
+
+
+def _pairing_options(name: str, conf: SfMConfig):
+    if name == "sequential":
+        opts = pycolmap.SequentialPairingOptions()
+        opts.overlap = conf.sequential_overlap
+        return opts
+    return pycolmap.ExhaustivePairingOptions() if name == "exhaustive" else pycolmap.SpatialPairingOptions()
+
+
+PAIR_GENERATORS = {"exhaustive": pycolmap.ExhaustivePairGenerator,
+                   "sequential": pycolmap.SequentialPairGenerator, "spatial": pycolmap.SpatialPairGenerator}
+
+
+def match_pairs(db: Path, pairs: list[tuple[str, str]], conf: SfMConfig, progress: StageProgress,
+                guided: bool, label: str) -> None:
+    """pycolmap matching and RANSAC verification (then guided re-matching) of the named image pairs only."""
+    pairs_file = db.with_name("pairs.txt")
+    pairs_file.write_text("".join(f"{a} {b}\n" for a, b in pairs))
+    popts = pycolmap.ImportedPairingOptions()
+    popts.match_list_path = pairs_file
+    with progress.task(f"matching features ({label})"):
+        pycolmap.match_image_pairs(db, matching_options=_matching_options(conf, guided),
+                                   pairing_options=popts, device=pycolmap.Device.cpu)
 
 
 # -- mapping ----------------------------------------------------------------------------------------
