@@ -105,6 +105,12 @@ class ViewsConfig:
     range_from_sources: bool = True
     """Depth range also from the sources' sparse points that project into the view (weak texture:
     a view's own points cluster on its few textured spots)."""
+    ground_near: bool = True
+    """The near end of a view's range also reaches the ground it sees (the plane under the cameras
+    through the lowest sparse points): outdoors the gravel or lawn in front of the camera has no SfM
+    points, and a range from the points alone starts behind it."""
+    max_depth_ratio: float = 10.0
+    """``ground_near`` lowers the near end at most to far / this."""
 
 
 @dataclass
@@ -161,6 +167,11 @@ class LossConfig:
     steps from random init): 510 (DTU's range in mm, the paper's units) collapses the network to a
     constant depth (0.02); 20 → 0.06 at step 100; 2 → 0.39; no smoothness → 0.43. At 2 the term
     decides only where the photometric gradient is flat (weak texture)."""
+    w_pseudo: float = 1.0
+    """λ6: robust regression on pseudo-labels (fusion-confirmed depths and SfM points, ``losses/pseudo.py``)
+    for samples that carry them (``selfsup.pseudo_rounds`` > 0); 0 switches it off."""
+    pseudo_beta: float = 0.01
+    """Pseudo-label term: log-depth residual where smooth-L1 turns from quadratic to linear (0.01 ≈ 1 %)."""
 
 
 @dataclass
@@ -224,6 +235,15 @@ class SelfSupConfig:
     """Views (evenly spread, centred crops) whose mean loss is reported before and after adapting."""
     checkpoint_every: int = 25
     """Steps between progress checkpoints, so an interrupted adaptation continues where it stopped."""
+    pseudo_rounds: int = 0
+    """Pseudo-label self-training rounds (0: photometric objective only). Round 1: the start network's
+    depth → pseudo-labels (``patchrecon.pseudo``) → adaptation with ``loss.w_pseudo``; round r + 1
+    recomputes the labels with round r's network. The ``steps`` are split evenly over the rounds."""
+    pseudo_min_views: int = 2
+    """N2 of the fusion test that confirms a pixel as a pseudo-label (0: fusion's per-pixel rule,
+    ``fusion.rule``); the other thresholds are ``fusion``'s."""
+    pseudo_sfm: bool = True
+    """Also use the SfM track points of ``sparse/`` as pseudo-labels (in the views of their track)."""
 
 
 @dataclass

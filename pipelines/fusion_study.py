@@ -87,6 +87,20 @@ def evaluate(scene: Path, ply: Path) -> dict:
             "P2": e["precision"]["2"], "R2": e["recall"]["2"]}
 
 
+def depth_metrics(scene: Path, ws: Path) -> dict:
+    """Share of pixels within 1 % of GT depth (all, weakly textured) and abs-rel of the depth maps."""
+    from patchrecon.evaluation import evaluate_depth_dirs
+
+    out = {}
+    for key, region in (("all", None), ("weak", scene / "weak_masks")):
+        if region is not None and not region.is_dir():
+            continue
+        m = evaluate_depth_dirs(ws / "depth", scene / "gt_depth", region)["overall"]
+        out[key] = {"within1": round(m["within"]["1"], 4), "within2": round(m["within"]["2"], 4),
+                    "abs_rel": round(m["abs_rel"], 4)}
+    return out
+
+
 def main(argv: list[str] | None = None) -> int:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--out", type=Path, required=True)
@@ -105,6 +119,7 @@ def main(argv: list[str] | None = None) -> int:
             scene, ws = prepare(preset, seed, args.views, args.width, args.height, args.out)
             if args.prepare_only:
                 continue
+            print(json.dumps({"scene": ws.name, "depth": depth_metrics(scene, ws)}), flush=True)
             for name, sets in variants:
                 ply = args.out / "clouds" / ws.name / f"{name}.ply"
                 stats, sec = fuse_variant(ws, sets, ply)

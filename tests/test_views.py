@@ -240,3 +240,27 @@ def test_dino_gt_cameras_without_points_get_ring_neighbours(tmp_path):
         centre = np.mean(scene.meta["bounds"], axis=0)
         z = (v.R @ centre + v.t)[2]
         assert v.depth_min < z < v.depth_max and v.depth_max < 2 * v.depth_min
+
+
+def test_near_end_of_the_range_reaches_the_ground_without_points():
+    from patchrecon.views.geometry import ground_near_depths, world_up
+
+    # three cameras 1.5 above a ground z = 0, looking at a wall 10 ahead; sparse points only on the wall
+    K = np.array([[500.0, 0, 319.5], [0, 500, 239.5], [0, 0, 1]])
+    E = np.stack([synthetic_look_at(np.array([x, 0, 1.5]), np.array([x, 10, 1.5])) for x in (-1, 0, 1)])
+    rng = np.random.default_rng(0)
+    wall = np.c_[rng.uniform(-5, 5, 300), np.full(300, 10.0), rng.uniform(0, 5, 300)]
+    assert np.allclose(world_up(E), [0, 0, 1])
+    near = ground_near_depths(np.stack([K] * 3), E, np.array([[640, 480]] * 3), wall)
+    # the ground is at the lowest points' height (1st percentile); the bottom image row descends
+    # 239.5 / 500 per unit of depth
+    height = 1.5 - np.percentile(wall[:, 2], 1)
+    assert np.allclose(near, height * 500 / 239.5, rtol=1e-6)
+    model = SparseModel(names=["a.png", "b.png", "c.png"], K=np.stack([K] * 3), cam_from_world=E,
+                        sizes=np.array([[640, 480]] * 3), points=wall,
+                        obs_point=np.tile(np.arange(300), 3), obs_image=np.repeat(np.arange(3), 300))
+    plain = select_views(model, ViewsConfig(ground_near=False))
+    ground = select_views(model, ViewsConfig())
+    assert all(v.depth_min > 7 for v in plain.views)  # from the wall's points only
+    assert all(2.2 < v.depth_min < 2.3 for v in ground.views)  # 2.99 × (1 − 0.25), ≥ far / 10
+    assert ground.meta["ground_near_views"] == 3

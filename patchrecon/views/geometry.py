@@ -22,6 +22,50 @@ def widen_range(lo: float, hi: float, margin: float, stretch: float = 0.0) -> tu
     return max(near, 0.5 * lo), max(hi + margin * length, hi * (1.0 + stretch))
 
 
+def world_up(cam_from_world: np.ndarray, min_agreement: float = 0.8) -> np.ndarray | None:
+    """The mean of the cameras' up directions (−y of each camera, in the world), or None when the
+    photos do not agree on one (mean length below ``min_agreement``: rotated or looking-down sets).
+
+    Example:
+        >>> world_up(np.stack([np.c_[np.diag([1.0, -1, -1]), np.zeros(3)]] * 2)).tolist()
+        [0.0, 1.0, 0.0]
+    """
+    ups = -cam_from_world[:, 1, :3]
+    mean = ups.mean(0)
+    norm = float(np.linalg.norm(mean))
+    return mean / norm if norm >= min_agreement else None
+
+
+def ground_near_depths(K: np.ndarray, cam_from_world: np.ndarray, sizes: np.ndarray, points: np.ndarray,
+                       percentile: float = 1.0, grid: int = 16) -> np.ndarray:
+    """(n,) nearest depth at which each view sees the ground, NaN where it sees none.
+
+    The ground is the plane normal to the cameras' common up direction through the lowest sparse
+    points (``percentile`` of their heights): outdoors it is where the gravel, the lawn or the road
+    lie, seen at a grazing angle, where SfM finds no points. Rays on a ``grid`` × ``grid`` pixel grid
+    are intersected with it; NaN when the cameras agree on no up direction or a camera is not above
+    the plane. K (n, 3, 3), cam_from_world (n, 3, 4), sizes (n, 2), points (P, 3).
+    """
+    n = len(cam_from_world)
+    near = np.full(n, np.nan)
+    up = world_up(cam_from_world)
+    if up is None or len(points) < 10:
+        return near
+    h0 = float(np.percentile(points @ up, percentile))
+    for i in range(n):
+        R, t = cam_from_world[i, :, :3], cam_from_world[i, :, 3]
+        height = float((-R.T @ t) @ up) - h0
+        if height <= 0:
+            continue
+        u, v = np.meshgrid(np.linspace(0, sizes[i, 0] - 1, grid), np.linspace(0, sizes[i, 1] - 1, grid))
+        rays = np.linalg.inv(K[i]) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])  # camera z = 1
+        down = -(rays.T @ R) @ up  # per unit of depth, how fast the ray descends
+        hits = height / down[down > 1e-9]
+        if len(hits):
+            near[i] = float(hits.min())
+    return near
+
+
 def view_point_sets(obs_point: np.ndarray, obs_image: np.ndarray, n: int) -> list[np.ndarray]:
     """Point indices observed by each of the n views (a loop-free split of the incidence)."""
     order = np.argsort(obs_image, kind="stable")

@@ -13,6 +13,7 @@ from .geometry import (
     camera_bounds,
     geometric_scores,
     geometric_sources,
+    ground_near_depths,
     point_bounds,
     sparse_depth_ranges,
 )
@@ -43,6 +44,22 @@ def fill_depth_ranges(ranges: np.ndarray, cam_from_world: np.ndarray, bounds: np
             ranges[i] = bounds_depth_range(cam_from_world[i], bounds)
             kinds.append("scene")
     return kinds
+
+
+def extend_to_ground(ranges: np.ndarray, model: SparseModel, conf: ViewsConfig) -> int:
+    """Lower the near end of each range (N, 2), in place, to the nearest ground the view sees
+    (``geometry.ground_near_depths``), by at most a far/near ratio of ``max_depth_ratio``; returns
+    how many views changed."""
+    if not conf.ground_near:
+        return 0
+    near = ground_near_depths(model.K, model.cam_from_world, model.sizes, model.points)
+    changed = 0
+    for i in np.flatnonzero(np.isfinite(near)):
+        lo = max(near[i] * (1.0 - conf.depth_stretch), ranges[i, 1] / conf.max_depth_ratio)
+        if lo < ranges[i, 0]:
+            ranges[i, 0] = lo
+            changed += 1
+    return changed
 
 
 def choose_sources(i: int, score: sparse.csr_matrix | None, shared: sparse.csr_matrix | None,
@@ -80,6 +97,7 @@ def select_views(model: SparseModel, conf: ViewsConfig) -> Scene:
                                     model.obs_point, model.obs_image, covis_sources, conf)
     bounds, bounds_kind = scene_bounds(model, conf)
     range_kinds = fill_depth_ranges(ranges, model.cam_from_world, bounds)
+    grounded = extend_to_ground(ranges, model, conf)
     views = []
     for i in range(n):
         srcs, scores, kind = choose_sources(i, score, shared, model, ranges, conf)
@@ -88,5 +106,6 @@ def select_views(model: SparseModel, conf: ViewsConfig) -> Scene:
                           depth_min=float(ranges[i, 0]), depth_max=float(ranges[i, 1]),
                           sources=srcs, scores=scores, source_kind=kind, range_kind=range_kinds[i]))
     meta = {"points": int(len(model.points)), "bounds": bounds.tolist(), "bounds_kind": bounds_kind,
+            "ground_near_views": grounded,
             "mvsnet_names": list(model.names)}
     return Scene(views=views, meta=meta)
