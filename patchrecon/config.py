@@ -260,6 +260,13 @@ class DepthConfig:
     """'cpu' or 'cuda'."""
     keep_out_of_range: bool = False
     """Keep depths outside the view's [depth_min, depth_max] (default: they become 0 = invalid)."""
+    confidence: str = "stages"
+    """The confidence written beside each depth map: 'stages' (the product of the cascade stages'
+    confidences) or 'final' (the last stage's only: with 8 hypotheses it is above 0.5 on 96–99 % of
+    the pixels of held-out synthetic scenes, right or wrong). Held-out (seed 951, 12 views): AUC vs
+    |error| < 1 % final 0.745–0.775, stages 0.744–0.774; share of correct depths among those above
+    0.5: final 0.59/0.21/0.83/0.17, stages 0.65/0.28/0.85/0.23 (rich/weak/facade/hard). The fused
+    F@2 mm does not move (rich 0.514 → 0.514, weak 0.206 → 0.205): the multi-view check decides."""
 
 
 @dataclass

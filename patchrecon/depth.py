@@ -21,6 +21,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 import torch
+import torch.nn.functional as F
 
 from .config import DepthConfig, ModelConfig
 from .data import read_image, resize_scale
@@ -146,18 +147,33 @@ def view_inputs(ws: Workspace, scene: Scene, i: int, conf: DepthConfig,
 
 
 @torch.inference_mode()
-def predict(model: torch.nn.Module, inp: ViewInputs, device: torch.device, bf16: bool
-            ) -> tuple[np.ndarray, np.ndarray]:
-    """(depth (h, w), confidence (h, w)) float32 numpy; non-finite values become 0."""
+def predict(model: torch.nn.Module, inp: ViewInputs, device: torch.device, bf16: bool,
+            confidence: str = "stages") -> tuple[np.ndarray, np.ndarray]:
+    """(depth (h, w), confidence (h, w)) float32 numpy; non-finite values become 0.
+
+    ``confidence``: 'final' (the last stage's probability mass around its depth) or 'stages' (the
+    product of every stage's, up-sampled; see DepthConfig.confidence)."""
     lo, hi = (torch.tensor([x], device=device) for x in inp.depth_range)
     with autocast(device, bf16):
         out = model(inp.images.to(device), inp.K.to(device), inp.cam_from_world.to(device), lo, hi)
     h, w = inp.size
     depth = out["depth"][0, :h, :w].float().cpu().numpy()
-    conf = out["confidence"][0, :h, :w].float().cpu().numpy()
+    conf = stage_confidence(out, (h, w)) if confidence == "stages" else out["confidence"][0, :h, :w]
+    conf = conf.float().cpu().numpy()
     depth = np.where(np.isfinite(depth) & (depth > 0), depth, 0).astype(np.float32)
     conf = np.clip(np.nan_to_num(conf, nan=0.0, posinf=0.0, neginf=0.0), 0, 1).astype(np.float32)
     return depth, conf
+
+
+def stage_confidence(out: dict, size: tuple[int, int]) -> torch.Tensor:
+    """(h, w) product of the stages' confidences (each (1, h_k, w_k), bilinearly up-sampled to size);
+    the final confidence when the network has no stages."""
+    stages = out.get("stages") or [{"confidence": out["confidence"]}]
+    conf = torch.ones(size, dtype=torch.float32, device=out["confidence"].device)
+    for st in stages:
+        c = st["confidence"][:1].float()[:, None]
+        conf = conf * F.interpolate(c, size=size, mode="bilinear", align_corners=False)[0, 0]
+    return conf
 
 
 def colorize(depth: np.ndarray) -> np.ndarray:
@@ -225,7 +241,7 @@ def _run(conf: DepthConfig, model_conf: ModelConfig, ws: Workspace, scene: Scene
                 skipped.append(view.name)
                 bar.advance(task)
                 continue
-            depth, confidence = predict(model, inp, device, bf16)
+            depth, confidence = predict(model, inp, device, bf16, conf.confidence)
             dropped += _drop_out_of_range(depth, confidence, inp.depth_range, conf.keep_out_of_range)
             write_view(paths[i], depth, confidence, inp.K_ref)
             bar.advance(task)

@@ -67,3 +67,31 @@ def test_default_checkpoint_follows_the_scene_unlike_random_init(tmp_path):
     trained = within_2pct(_predict(load_weights("default", ModelConfig()).model, s)[0])
     random = within_2pct(_predict(build_model(ModelConfig()), s)[0])
     assert trained >= 0.3 and trained >= 3 * random, (trained, random)
+
+
+def test_stage_confidence_separates_right_from_wrong_depths(tmp_path):
+    """The product of the stages' confidences (what `depth` writes) keeps a larger share of right
+    depths above fusion's 0.5 than the last stage's alone, which passes nearly every pixel."""
+    from patchrecon.depth import stage_confidence
+    from patchrecon.io.pfm import read_pfm
+
+    torch.set_num_threads(1)
+    s = _sample(tmp_path, views=5, width=320, height=256, index=2)
+    gt = read_pfm(tmp_path / "syn" / "gt_depth" / f"{int(s['ref_index']):03d}.pfm")
+    model = load_weights("default", ModelConfig()).model.eval()
+    with torch.inference_mode():
+        out = model(s["images"][None], s["K"][None], s["cam_from_world"][None],
+                    s["depth_min"].reshape(1), s["depth_max"].reshape(1))
+    valid = gt > 0
+    right = np.abs(out["depth"][0].numpy() - gt) < 0.01 * gt
+    final = out["confidence"][0].numpy()
+    stages = stage_confidence(out, gt.shape).numpy()
+    assert stages.shape == gt.shape and (stages <= final + 1e-6).all()  # a product of values ≤ 1
+
+    def precision(c):
+        keep = valid & (c > 0.5)
+        return float(right[keep].mean()), float(keep.sum() / valid.sum())
+
+    (p_final, kept_final), (p_stages, kept_stages) = precision(final), precision(stages)
+    assert kept_final > 0.9 and kept_stages < kept_final - 0.05, (kept_final, kept_stages)
+    assert p_stages > p_final + 0.02, (p_final, p_stages)
