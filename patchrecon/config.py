@@ -241,7 +241,10 @@ class SelfSupConfig:
     recomputes the labels with round r's network. The ``steps`` are split evenly over the rounds."""
     pseudo_min_views: int = 2
     """N2 of the fusion test that confirms a pixel as a pseudo-label (0: fusion's per-pixel rule,
-    ``fusion.rule``); the other thresholds are ``fusion``'s."""
+    ``fusion.rule``); the other thresholds are ``fusion``'s but for ``pseudo_max_depth_error``."""
+    pseudo_max_depth_error: float = 0.01
+    """Relative depth difference a source may have from a pixel that becomes a label (fusion's
+    ``max_depth_error`` for the labels; 0: fusion's own)."""
     pseudo_sfm: bool = True
     """Also use the SfM track points of ``sparse/`` as pseudo-labels (in the views of their track)."""
 
@@ -295,6 +298,9 @@ class FusionConfig:
     """Minimum network confidence (DTU papers use 0.8–0.9 with well-trained networks)."""
     num_sources: int = 10
     """Source views checked per reference (from scene.json, best first)."""
+    min_signal: float = 2.0
+    """Reference pixels whose 5x5 neighbourhood is nowhere brighter than this (grey levels 0–255, any
+    channel) are not fused: pure black carries no photometric signal (0: off)."""
     normal_radius: int = 3
     """Point normals from the reference depth map: central-difference half-width and σ of the
     Gaussian averaging of the tangents, in pixels (raw differences of noisy depths are useless)."""

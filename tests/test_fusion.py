@@ -288,3 +288,17 @@ def test_validated_depth_maps_are_the_kept_pixels_with_their_support(tmp_path):
     raw = np.abs(read_pfm(ws.depth_path("view_000"))[kept] / gt[kept] - 1)
     fused = np.abs(depth[kept] / gt[kept] - 1)
     assert np.median(fused) < 0.7 * np.median(raw)  # averaged over the agreeing views
+
+
+def test_black_pixels_carry_no_signal_and_are_not_fused(tmp_path):
+    import cv2
+
+    ws = _plane(tmp_path)
+    path = ws.images / "view_000.png"
+    img = cv2.imread(str(path))
+    img[:, :40] = 0  # the left half of the reference is underexposed: pure black
+    cv2.imwrite(str(path), img)
+    shares = {lvl: _fuse(ws, min_consistent_views=2, min_signal=lvl)[1]["kept_share"]["view_000"]
+              for lvl in (0, 2)}
+    # the black half loses its points except within the 5x5 window of the lit half (2 columns)
+    assert shares[0] > 0.85 and abs(shares[2] - shares[0] * 42 / 80) < 0.05, shares  # observed 0.89, 0.42

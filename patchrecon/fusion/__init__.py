@@ -61,7 +61,7 @@ def fuse_view(store: MapStore, i: int, sources: list[int], conf: FusionConfig,
     view, depth = store.scene.views[i], store.depth(i)
     K = view_K(view, depth)
     candidates = (depth > 0) & (store.confidence(i, depth.shape) > conf.conf_threshold)
-    candidates = candidates.reshape(-1)
+    candidates = candidates.reshape(-1) & store.has_signal(i, conf.min_signal)
     if consumed is not None:
         candidates &= ~consumed[i]
     src = [_source(store, s, view) for s in sources]
