@@ -5,12 +5,14 @@ only where their frusta overlap and where they look at the scene from similar di
 camera's frustum is sampled on a grid of pixels at a few depths around the scene depth (the distance
 along its optical axis to the point the optical axes converge on); the share of those samples another
 camera sees (in front of it, inside its image) measures the shared depth volume. Pairs are kept
-when their optical axes are at most ``max_angle`` apart and the shared share is at least
+when their optical axes are at most ``max_angle`` apart and the mean of their two shares is at least
 ``min_overlap``; each image then keeps its ``max_per_image`` best pairs (a pair stays when either
-of its images keeps it).
+of its images keeps it). The cost is N² × 245 projections, one matrix product per block of
+cameras (``BLOCK_BYTES``).
 
 Shapes: ``K`` (N, 3, 3) pinhole intrinsics, ``cam_from_world`` (N, 3, 4) world→camera [R|t],
-``sizes`` (N, 2) width and height in pixels. Everything is numpy, no pycolmap.
+``sizes`` (N, 2) width and height in pixels; pixel coordinates from the image's top-left corner, as
+COLMAP's (half a pixel either way changes nothing here). Everything is numpy, no pycolmap.
 """
 
 from __future__ import annotations
@@ -29,7 +31,7 @@ BLOCK_BYTES = 64 << 20
 
 
 def centres_and_axes(cam_from_world: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """Camera centres (N, 3) and unit optical axes (N, 3, world) of world→camera poses (N, 3, 4).
+    """Camera centres (N, 3) and unit optical axes (N, 3), in world coordinates, of poses (N, 3, 4).
 
     Example:
         >>> E = np.array([[[1.0, 0, 0, 0], [0, 1, 0, 0], [0, 0, 1, 5]]])  # 5 units behind the origin
@@ -88,7 +90,7 @@ def frustum_samples(K: np.ndarray, cam_from_world: np.ndarray, sizes: np.ndarray
     """
     cells = (np.arange(GRID) + 0.5) / GRID
     u, v = np.meshgrid(cells, cells)
-    pix = np.stack([u.ravel(), v.ravel()], 1)[None] * sizes[:, None, :] - 0.5  # (N, G², 2)
+    pix = np.stack([u.ravel(), v.ravel()], 1)[None] * sizes[:, None, :]  # (N, G², 2)
     rays = np.einsum("nij,nsj->nsi", np.linalg.inv(K), np.concatenate([pix, np.ones_like(pix[..., :1])], 2))
     z = depths[:, None] * np.asarray(DEPTH_FACTORS)[None]  # (N, D)
     cam_pts = (rays[:, None] * z[:, :, None, None]).reshape(len(K), -1, 3)  # rays have z = 1
@@ -106,22 +108,19 @@ def shared_share(K: np.ndarray, cam_from_world: np.ndarray, sizes: np.ndarray,
         >>> sizes = np.full((4, 2), 100)
         >>> share = shared_share(K, E, sizes, frustum_samples(K, E, sizes, scene_depths(E)))
         >>> share.round(2)[0].tolist()  # the opposite camera sees the frustum too: hence the angle test
-        [1.0, 0.58, 0.64, 0.55]
+        [1.0, 0.59, 0.64, 0.58]
     """
     n, s = samples.shape[:2]
-    R, t = cam_from_world[:, :, :3], cam_from_world[:, :, 3]
+    P = np.einsum("nij,njk->nik", K, cam_from_world).reshape(3 * n, 4)  # projection matrices, stacked
+    w, h = sizes[None, None, :, 0], sizes[None, None, :, 1]
     share = np.empty((n, n))
     block = max(1, BLOCK_BYTES // (n * s * 3 * 8 * 3))
     for i0 in range(0, n, block):
         X = samples[i0:i0 + block]  # (B, S, 3)
-        cam = np.einsum("jab,isb->ijsa", R, X) + t[None, :, None, :]  # (B, N, S, 3)
-        pix = np.einsum("jab,ijsb->ijsa", K, cam)
-        z = pix[..., 2]
-        with np.errstate(divide="ignore", invalid="ignore"):
-            x, y = pix[..., 0] / z, pix[..., 1] / z
-        w, h = sizes[None, :, None, 0], sizes[None, :, None, 1]
-        inside = (z > 0) & (x >= -0.5) & (x <= w - 0.5) & (y >= -0.5) & (y <= h - 0.5)
-        share[i0:i0 + block] = inside.mean(2)
+        pix = (np.concatenate([X, np.ones_like(X[..., :1])], 2) @ P.T).reshape(len(X), s, n, 3)
+        x, y, z = pix[..., 0], pix[..., 1], pix[..., 2]  # z: depth in camera j (K's last row is 0 0 1)
+        inside = (z > 0) & (x >= 0) & (x <= w * z) & (y >= 0) & (y <= h * z)
+        share[i0:i0 + block] = inside.mean(1)
     return share
 
 
