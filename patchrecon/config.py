@@ -282,8 +282,9 @@ class FusionConfig:
     point), 'dynamic' (fewer views within tighter thresholds) or 'fixed'."""
     adaptive_share: float = 0.25
     """Visibility rule: share of the sources that see a point that must agree (≤ 8 → 2, 9–12 → 3,
-    13+ → 4). Measured on 9 synthetic presets (seed 11, 12 views): mean F@2 0.25 ≥ 0.3 > 0.4; at 0.25
-    within 0.01 of the best fixed N2 on every preset (fusion_study.py; the note of issue 10)."""
+    13+ → 4). Tuned on 9 synthetic presets (seed 11, 12 views: mean F@2 at 0.25 ≥ 0.3 > 0.4); held out
+    (seed 951): within 0.002–0.008 of the best fixed N2 on the orbit presets, 0.016–0.018 below N2 = 4
+    on the two facade presets (pipelines/fusion_study.py)."""
     adaptive_min: int = 2
     """Fewest agreeing sources the adaptive rules accept."""
     adaptive_max: int = 4
