@@ -42,7 +42,8 @@ class SfMConfig:
     """Known cameras: which photo pairs are matched. 'frustum': pairs whose view frusta overlap, from the
     poses alone (``known_max_pair_angle``, ``known_min_overlap``, ``known_max_pairs_per_image``; any set
     size); 'matcher': the pairs of ``matcher`` (exhaustive up to ``exhaustive_max_images``, then
-    spatial or sequential)."""
+    spatial or sequential; with 'epipolar' matching, which has no RANSAC to reject a pair, its
+    wide-baseline pairs add wrong points)."""
     known_max_pair_angle: float = 75.0
     """'frustum': largest angle in degrees between the optical axes of a matched pair."""
     known_min_overlap: float = 0.1
@@ -57,7 +58,7 @@ class SfMConfig:
     and in front of both cameras, then pycolmap's ratio test and cross check among those; no RANSAC.
     'pycolmap': pycolmap's matching and RANSAC verification, then its guided re-matching with the
     estimated geometry if ``known_guided_matching`` (the path before; its CPU guided matching compares
-    every descriptor pair: about 15× slower per pair)."""
+    every descriptor pair: 20–30× slower a pair with 8k features a photo, 4× with 2k)."""
     known_max_epipolar_error: float = 4.0
     """'epipolar': largest distance in pixels (at the photos' resolution) of a match from its epipolar
     line, in both photos (pycolmap's guided matching uses its 4 px RANSAC threshold)."""

@@ -9,7 +9,7 @@ the ground truth::
     .venv/bin/python pipelines/bench_known_matching.py                       # fountain-P11, 800 px
     .venv/bin/python pipelines/bench_known_matching.py --scene /tmp/synth46 --modes frustum+epipolar
 
-Not a test: the old mode takes minutes (fountain-P11 at 800 px: about 3 min on two cores). Figures
+Not a test: the old mode takes minutes (fountain-P11 at 800 px: 4–9 min on two shared cores). Figures
 also go to ``OUT/bench_known_matching.json``.
 """
 
