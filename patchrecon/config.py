@@ -240,10 +240,15 @@ class SelfSupConfig:
     """Pseudo-label self-training rounds (0: photometric objective only). Round 1: the start network's
     depth → pseudo-labels (``patchrecon.pseudo``) → adaptation with ``loss.w_pseudo``; round r + 1
     recomputes the labels with round r's network. The ``steps`` are split evenly over the rounds."""
-    pseudo_min_views: int = 2
+    pseudo_min_views: int = 3
     """N2 of the fusion test that confirms a pixel as a pseudo-label (0: fusion's per-pixel rule,
-    ``fusion.rule``); the other thresholds are ``fusion``'s but for ``pseudo_max_depth_error``."""
-    pseudo_max_depth_error: float = 0.01
+    ``fusion.rule``); the other thresholds are ``fusion``'s but for ``pseudo_max_depth_error``.
+    Measured with the default network, rich synthetic scenes of 6–8 views at 160×128 (fp32 labels):
+    N2 3 at 0.5 % error labels 0.29–0.36 of the GT pixels, 0.91–0.92 of them within 1 % of GT; at
+    0.3 %, 0.20–0.28 and 0.93–0.95; N2 4 at 0.5 %, 0.15–0.25 and 0.94–0.96. Weak-texture scenes (8
+    views, 320×240, bf16): N2 2 at 1 % 0.55 within 1 %, N2 3 at 0.3 % 0.79 (the network's errors on
+    blank surfaces agree across views)."""
+    pseudo_max_depth_error: float = 0.003
     """Relative depth difference a source may have from a pixel that becomes a label (fusion's
     ``max_depth_error`` for the labels; 0: fusion's own)."""
     pseudo_sfm: bool = True

@@ -1,4 +1,12 @@
-"""Training samples from scenes: image reading, consistent resize and crops, the Dataset."""
+"""Training samples from scenes: image reading, consistent resize and crops, the Dataset.
+
+Pseudo-labels (self-training, ``patchrecon.pseudo``): an ``.npz`` per view with ``depth`` (h, w)
+float32 (0 = no label) and ``weight`` (h, w) float32 in [0, 1] over the whole view at any size of
+the view's aspect. A dataset given them adds to each sample the reference's labels resized to the
+reference image's size (nearest pixel centre: labels are never blended) and cropped with it::
+
+    pseudo_depth (H, W), pseudo_weight (H, W)    float32, zeros where (or when) there is no label
+"""
 
 from __future__ import annotations
 
@@ -85,6 +93,34 @@ def _centred_offset(centre: float, size: int, full: int) -> int:
     return int(np.clip(round(centre - size / 2), 0, full - size))
 
 
+def resize_nearest(image: np.ndarray, size: tuple[int, int]) -> np.ndarray:
+    """``image`` (h, w) sampled at the pixel centres of a ``size`` (H, W) grid over the same view.
+
+    Example:
+        >>> resize_nearest(np.arange(4.0).reshape(2, 2), (4, 4))[0].tolist()
+        [0.0, 0.0, 1.0, 1.0]
+    """
+    h, w = image.shape[:2]
+    H, W = size
+    if (h, w) == (H, W):
+        return image
+    rows = np.clip(np.floor((np.arange(H) + 0.5) * h / H), 0, h - 1).astype(np.int64)
+    cols = np.clip(np.floor((np.arange(W) + 0.5) * w / W), 0, w - 1).astype(np.int64)
+    return image[rows[:, None], cols[None, :]]
+
+
+def read_labels(path: Path) -> tuple[np.ndarray, np.ndarray]:
+    """A pseudo-label file → (depth (h, w), weight (h, w)) float32 (format in the module docstring)."""
+    try:
+        with np.load(path) as f:
+            depth, weight = f["depth"].astype(np.float32), f["weight"].astype(np.float32)
+    except (OSError, KeyError, ValueError) as e:
+        raise PatchreconError(f"cannot read pseudo-labels {path}: {e}") from e
+    if depth.shape != weight.shape or depth.ndim != 2:
+        raise PatchreconError(f"{path}: depth {depth.shape} and weight {weight.shape} must be one (h, w)")
+    return depth, weight
+
+
 def check_size(height: int, width: int) -> None:
     if height <= 0 or width <= 0 or height % 32 or width % 32:
         raise PatchreconError(f"training size {width}x{height} must be positive multiples of 32")
@@ -99,15 +135,19 @@ class MVSDataset(torch.utils.data.Dataset):
 
     Randomness (crop position, DTU lighting) comes from ``numpy.random.default_rng([seed, epoch, i])``,
     so a sample depends only on (seed, epoch, index): resuming a run reproduces it exactly.
-    ``random=False`` gives centred crops and a fixed lighting (evaluation).
+    ``random=False`` gives centred crops and a fixed lighting (evaluation). ``pseudo`` maps (scene
+    index, view index) to a pseudo-label file (module docstring); with it every sample carries
+    ``pseudo_depth`` / ``pseudo_weight`` (zeros for views without a file).
     """
 
     def __init__(self, scenes: list[SceneData], num_sources: int = 4, height: int = 256, width: int = 320,
-                 max_image_size: int = 640, seed: int = 0, random: bool = True) -> None:
+                 max_image_size: int = 640, seed: int = 0, random: bool = True,
+                 pseudo: dict[tuple[int, int], Path] | None = None) -> None:
         check_size(height, width)
         for s in scenes:
             prepare_scene(s, num_sources)
         self.scenes, self.num_sources, self.seed, self.random = scenes, num_sources, seed, random
+        self.pseudo = pseudo
         self.height, self.width, self.max_image_size = height, width, max_image_size
         self.items = [(si, vi) for si, s in enumerate(scenes) for vi, v in enumerate(s.views) if v.sources]
         if not self.items:
@@ -139,7 +179,20 @@ class MVSDataset(torch.utils.data.Dataset):
         out = dict(main)
         out.update({f"best_{k}": v for k, v in best.items()})
         out["scene_index"], out["ref_index"] = torch.tensor(si), torch.tensor(ref)
+        if self.pseudo is not None:
+            out["pseudo_depth"], out["pseudo_weight"] = self._labels(si, ref, img.shape[:2], anchor)
         return out
+
+    def _labels(self, si: int, vi: int, size: tuple[int, int], anchor: tuple[int, int]
+                ) -> tuple[torch.Tensor, torch.Tensor]:
+        """View ``vi``'s pseudo-labels at the resized image ``size`` (h, w), cropped at ``anchor``
+        like the image: two (H, W) tensors, zeros when the view has none."""
+        path = self.pseudo.get((si, vi))
+        if path is None:
+            return torch.zeros(self.height, self.width), torch.zeros(self.height, self.width)
+        x, y = anchor
+        maps = [resize_nearest(m, size)[y:y + self.height, x:x + self.width] for m in read_labels(path)]
+        return tuple(torch.from_numpy(np.ascontiguousarray(m)) for m in maps)
 
     def _anchor(self, w: int, h: int, rng: np.random.Generator) -> tuple[int, int]:
         if self.random:

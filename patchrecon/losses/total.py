@@ -1,7 +1,8 @@
 """The unsupervised objective: L_SS per stage and L_MS = Σ_k μ_k·L_SS^(k) (PatchMVSNet Eq. 11–12).
 
-L_SS = λ1·photo + λ2·SSIM + λ3·geometric + λ4·smooth + λ5·feature, λ and μ from ``LossConfig``; a
-term whose weight is 0 is not computed. Each stage's images and intrinsics are resized to the
+L_SS = λ1·photo + λ2·SSIM + λ3·geometric + λ4·smooth + λ5·feature (+ λ6·pseudo on samples that
+carry pseudo-labels, ``pseudo.py``), λ and μ from ``LossConfig``; a term whose weight is 0 is not
+computed. Each stage's images and intrinsics are resized to the
 stage's depth resolution. Stage graphs stay separate: every term of stage k depends only on stage
 k's depth (the network detaches between stages); the multi-scale merged patch term uses the coarser
 stage's *images*, not its depth (see ``multiscale.py``), so nothing crosses stages.
@@ -27,6 +28,7 @@ from .feature import FeatureLoss, load_feature_net
 from .geometric import geometric_loss
 from .multiscale import merge, render_coarse
 from .photometric import Rendered, render, rendered_loss
+from .pseudo import pseudo_loss
 from .smooth import smooth_loss
 from .ssim import ssim_loss
 
@@ -107,7 +109,7 @@ class UnsupervisedLoss(nn.Module):
     def weight(self, name: str) -> float:
         c = self.conf
         return {"photo": c.w_photo, "ssim": c.w_ssim, "geometric": c.w_geometric, "smooth": c.w_smooth,
-                "feature": c.w_feature}[name]
+                "feature": c.w_feature, "pseudo": c.w_pseudo}[name]
 
     def stage_terms(self, sample: dict, cur: StageInputs, prev: StageInputs | None, depth: torch.Tensor,
                     depth_best: torch.Tensor | None, feats) -> dict[str, torch.Tensor]:
@@ -127,6 +129,9 @@ class UnsupervisedLoss(nn.Module):
         if c.w_feature > 0 and feats is not None:
             parts["feature"] = self.feature(feats, depth, sample["K"], sample["cam_from_world"],
                                             tuple(sample["images"].shape[-2:]))
+        if c.w_pseudo > 0 and "pseudo_depth" in sample:
+            parts["pseudo"] = pseudo_loss(depth, sample["pseudo_depth"], sample["pseudo_weight"],
+                                          c.pseudo_beta)
         return parts
 
     def render(self, cur: StageInputs, depth: torch.Tensor) -> Rendered:
