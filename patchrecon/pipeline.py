@@ -85,9 +85,9 @@ def _views(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) 
 
 
 def _selfsupervise(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
-    from . import train
+    from . import selfsup
 
-    train.selfsupervise(conf, ws.root, overwrite=opts.overwrite)
+    selfsup.main(conf, ws.root, overwrite=opts.overwrite)
 
 
 def _depth(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:

@@ -1,4 +1,5 @@
-"""`patchrecon train DATA... OUT`: unsupervised training, and the step loop shared with selfsupervise.
+"""`patchrecon train DATA... OUT`: unsupervised training, and the trainer and step loop that the
+self-supervision stage (``selfsup.py``, which imports this module, never the reverse) builds on.
 
 Paper recipe: Adam, lr 1e-3 halved every 2 epochs, 4 source views, the PatchMVSNet losses
 (``losses.total.UnsupervisedLoss``); no ground-truth depth anywhere. One step = one batch of samples
@@ -34,10 +35,10 @@ from .errors import PatchreconError
 from .log import console, logger
 from .runtime import DEFAULT_WEIGHTS, Weights, autocast, bf16_supported, load_weights, setup_device
 
-__all__ = ["train", "selfsupervise", "load_weights", "Weights", "DEFAULT_WEIGHTS", "autocast",
-           "bf16_supported", "setup_device"]
+__all__ = ["train", "Trainer", "make_trainer", "build_trainer", "run_steps", "load_weights", "Weights",
+           "DEFAULT_WEIGHTS", "autocast", "bf16_supported", "setup_device"]
 
-TERMS_SHOWN = ("total", "photo", "ssim", "geometric", "smooth", "feature")
+TERMS_SHOWN = ("total", "photo", "ssim", "geometric", "smooth", "feature", "pseudo")
 """Loss terms shown in the progress bar (the CSV gets every term, per stage too)."""
 
 
@@ -290,26 +291,37 @@ RESUME_KEEPS_NEW = ("epochs", "max_steps", "max_minutes", "checkpoint_every", "d
 """TrainConfig fields a resumed run takes from the new command line; the rest comes from the checkpoint."""
 
 
-def build_trainer(conf: PipelineConfig, steps_per_epoch: int, lr: float, halve_every_steps: int) -> Trainer:
-    """Model (random init or ``conf.train.init_weights``), objective, Adam and the step-wise schedule."""
+def make_trainer(conf: PipelineConfig, model: nn.Module, lr: float, halve_every_steps: int = 0) -> Trainer:
+    """``model`` on ``conf.train.device`` with the objective of ``conf.loss``, Adam at ``lr`` and a
+    step-wise schedule (halved every ``halve_every_steps``; 0: constant)."""
     from .losses.total import UnsupervisedLoss
-    from .models.registry import build_model
 
     tc = conf.train
     device = setup_device(tc.device, tc.num_threads)
-    torch.manual_seed(tc.seed)
-    if tc.init_weights:
-        w = load_weights(tc.init_weights, conf.model)
-        model, conf.model = w.model, w.model_conf
-        conf.notes += [w.note] if w.note else []
-    else:
-        model = build_model(conf.model)
     model = model.to(device)
     criterion = UnsupervisedLoss(conf.loss, conf.model).to(device)
     conf.notes += [n for n in criterion.notes if n not in conf.notes]
     optimizer = torch.optim.Adam(model.parameters(), lr=lr)
-    scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=max(1, halve_every_steps), gamma=0.5)
+    if halve_every_steps > 0:
+        scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=halve_every_steps, gamma=0.5)
+    else:
+        scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0)
     return Trainer(model, criterion, optimizer, scheduler, device, tc.bf16, conf.loss.w_geometric > 0)
+
+
+def build_trainer(conf: PipelineConfig, steps_per_epoch: int, lr: float, halve_every_steps: int) -> Trainer:
+    """Model (random init or ``conf.train.init_weights``), objective, Adam and the step-wise schedule."""
+    from .models.registry import build_model
+
+    setup_device(conf.train.device, conf.train.num_threads)
+    torch.manual_seed(conf.train.seed)
+    if conf.train.init_weights:
+        w = load_weights(conf.train.init_weights, conf.model)
+        model, conf.model = w.model, w.model_conf
+        conf.notes += [w.note] if w.note else []
+    else:
+        model = build_model(conf.model)
+    return make_trainer(conf, model, lr, max(1, halve_every_steps))
 
 
 def _resumed_config(conf: PipelineConfig, ckpt: dict) -> PipelineConfig:
@@ -369,9 +381,3 @@ def train(conf: PipelineConfig, data: list[Path], out: Path, resume: bool = Fals
     logger.info(f"step {step}: {format_terms(terms)} → {last}")
     return last
 
-
-def selfsupervise(conf: PipelineConfig, ws: Path, overwrite: bool = False) -> Path:
-    """Adapt the network on a workspace's own views (see ``selfsup.py``)."""
-    from .selfsup import selfsupervise as _selfsupervise
-
-    return _selfsupervise(conf, ws, overwrite)

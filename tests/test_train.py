@@ -8,6 +8,7 @@ from pathlib import Path
 import pytest
 import torch
 
+from patchrecon import selfsup
 from patchrecon import train as tr
 from patchrecon.config import PipelineConfig
 from patchrecon.errors import PatchreconError
@@ -152,7 +153,7 @@ def test_selfsupervise_writes_adapted_and_reports_losses(tmp_path: Path) -> None
 
     ws = make_plane_scene(tmp_path / "ws", n_views=3, sources=True)
     conf = _selfsup_conf(3)
-    path = tr.selfsupervise(conf, ws)
+    path = selfsup.main(conf, ws)
     assert path == ws / "checkpoints" / "adapted.pt" and path.exists()
     ckpt = torch.load(path, weights_only=True)
     assert ckpt["step"] == 3 and ckpt["start_weights"] == "random init"
@@ -161,7 +162,7 @@ def test_selfsupervise_writes_adapted_and_reports_losses(tmp_path: Path) -> None
     assert torch.isfinite(torch.tensor([s["loss_before"], s["loss_after"]])).all()
     assert not (ws / "checkpoints" / "adapting.pt").exists()
     mtime = path.stat().st_mtime_ns
-    tr.selfsupervise(conf, ws)  # resumable: done → skipped
+    selfsup.main(conf, ws)  # resumable: done → skipped
     assert path.stat().st_mtime_ns == mtime
     w = tr.load_weights("adapted", conf.model, ws / "checkpoints")  # what depth's 'adapted' resolves to
     assert w.source == str(path)
@@ -169,10 +170,10 @@ def test_selfsupervise_writes_adapted_and_reports_losses(tmp_path: Path) -> None
 
 def test_selfsupervise_continues_an_interrupted_run(tmp_path: Path) -> None:
     ws = make_plane_scene(tmp_path / "ws", n_views=3, sources=True)
-    tr.selfsupervise(_selfsup_conf(2), ws)
+    selfsup.main(_selfsup_conf(2), ws)
     # as if killed after step 2 of 4: the finished file becomes the progress file
     (ws / "checkpoints" / "adapted.pt").rename(ws / "checkpoints" / "adapting.pt")
-    tr.selfsupervise(_selfsup_conf(4), ws)
+    selfsup.main(_selfsup_conf(4), ws)
     assert torch.load(ws / "checkpoints" / "adapted.pt", weights_only=True)["step"] == 4
     with open(ws / "logs" / "selfsup_log.csv", newline="") as f:
         assert [int(r["step"]) for r in csv.DictReader(f)] == [0, 1, 2, 3]

@@ -70,6 +70,8 @@ def selfsupervise(
     width: int = typer.Option(None, "--width", help="Crop width (multiple of 32)."),
     max_image_size: int = typer.Option(None, "--max-image-size", help="Longest side before cropping."),
     sources: int = typer.Option(None, "--sources", "--views", help="Source views per sample."),
+    pseudo_rounds: int = typer.Option(None, "--pseudo-rounds",
+                                      help="Pseudo-label self-training rounds (0: photometric only)."),
     device: str = DeviceOpt,
     bf16: bool = Bf16Opt,
     seed: int = SeedOpt,
@@ -80,13 +82,14 @@ def selfsupervise(
     overwrite: bool = OverwriteOpt,
 ) -> None:
     """Adapt the network on the scene's own views → WORKSPACE/checkpoints/adapted.pt."""
-    from ..train import selfsupervise as run_selfsup
+    from ..selfsup import main as run_selfsup
     from ..workspace import Workspace
 
     conf = build_config(preset, config, set_, {
         "selfsup.weights": weights, "selfsup.steps": steps, "selfsup.max_minutes": max_minutes,
         "selfsup.lr": lr, "selfsup.height": height, "selfsup.width": width,
-        "selfsup.max_image_size": max_image_size, "train.num_sources": sources, "train.device": device,
+        "selfsup.max_image_size": max_image_size, "selfsup.pseudo_rounds": pseudo_rounds,
+        "train.num_sources": sources, "train.device": device,
         "train.bf16": bf16, "train.seed": seed, "train.num_threads": threads})
     path = run_selfsup(conf, workspace, overwrite=overwrite)
     info = Workspace(workspace).read_summary().get("selfsupervise", {})

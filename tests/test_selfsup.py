@@ -1,0 +1,265 @@
+"""Self-supervision: the pseudo-label term, pseudo-labels against GT, labels cropped like the images,
+and `selfsupervise` doing real work (lower loss, changed weights; a no-op trainer fails)."""
+
+from __future__ import annotations
+
+import ast
+import csv
+import json
+import shutil
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from patchrecon import pseudo, selfsup
+from patchrecon.config import LossConfig, PipelineConfig
+from patchrecon.data import MVSDataset, read_workspace
+from patchrecon.io.pfm import read_pfm
+from patchrecon.losses.pseudo import pseudo_loss
+from patchrecon.losses.total import UnsupervisedLoss
+from patchrecon.scene import Scene
+from patchrecon.workspace import Workspace
+from tests.test_data import make_plane_scene, plane_depth
+from tests.test_train import tiny_conf
+
+torch.set_num_threads(1)
+
+REPO = Path(__file__).resolve().parents[1]
+
+
+# -- the loss term ------------------------------------------------------------------------------
+
+
+def test_pseudo_term_is_zero_at_the_label_and_grows_with_the_error() -> None:
+    label = torch.full((1, 16, 16), 5.0)
+    weight = torch.ones_like(label)
+    values = [float(pseudo_loss(label * (1 + e), label, weight)) for e in (0.0, 0.003, 0.01, 0.03, 0.1, 0.3)]
+    assert values[0] == 0.0
+    assert all(b > a for a, b in zip(values, values[1:], strict=False)), values
+    assert values[4] == pytest.approx(np.log(1.1) - 0.005, rel=1e-4)  # linear part: |log ratio| − β/2
+    # robust: a 10× error costs ~log(10), not its square
+    assert float(pseudo_loss(label * 10, label, weight)) < 2.5
+
+
+def test_pseudo_term_is_weighted_masked_and_compares_every_stage_at_the_label_pixels() -> None:
+    label = torch.zeros(1, 8, 8)
+    label[0, 2, 3], label[0, 5, 6] = 2.0, 4.0  # two sparse labels
+    weight = (label > 0).float()
+    coarse = torch.full((1, 2, 2), 2.0, requires_grad=True)  # a 1/4 stage: constant 2
+    loss = pseudo_loss(coarse, label, weight)
+    assert float(loss.detach()) == pytest.approx((0 + (np.log(2) - 0.005)) / 2, rel=1e-4)
+    loss.backward()
+    assert coarse.grad is not None and coarse.grad.abs().sum() > 0
+    weight[0, 5, 6] = 0.0  # the wrong label switched off
+    assert float(pseudo_loss(coarse, label, weight)) == 0.0
+    empty = pseudo_loss(coarse, label, torch.zeros_like(label))
+    assert float(empty) == 0.0 and empty.requires_grad
+
+
+def test_unsupervised_loss_adds_the_pseudo_term_only_with_labels_and_weight() -> None:
+    from patchrecon.losses.sweep import plane_views
+
+    v = plane_views("slanted", 0.1, 0.0, width=64, height=48, focal=80.0).torch()
+    true = v["depth"][:, 0]
+    sample = {"images": v["images"], "K": v["K"], "cam_from_world": v["cam_from_world"],
+              "depth_min": torch.tensor([1.0]), "depth_max": torch.tensor([10.0])}
+    out = {"stages": [{"depth": true}]}
+    crit = UnsupervisedLoss(LossConfig(w_feature=0.0, w_geometric=0.0, stage_weights=(1.0,)))
+    base, terms = crit(sample, out)
+    assert "pseudo" not in terms
+    labelled = {**sample, "pseudo_depth": true * 1.05, "pseudo_weight": torch.ones_like(true)}
+    total, terms = crit(labelled, out)
+    assert float(terms["pseudo"]) == pytest.approx(np.log(1.05) - 0.005, rel=1e-3)
+    assert float(total) == pytest.approx(float(base) + float(terms["pseudo"]), rel=1e-5)
+    off = UnsupervisedLoss(LossConfig(w_feature=0.0, w_geometric=0.0, stage_weights=(1.0,), w_pseudo=0.0))
+    assert "pseudo" not in off(labelled, out)[1]
+
+
+# -- labels in the dataset ----------------------------------------------------------------------
+
+
+@pytest.mark.parametrize("max_size", [0, 60])
+def test_dataset_crops_and_resizes_labels_like_the_images(tmp_path: Path, max_size: int) -> None:
+    ws = make_plane_scene(tmp_path / "plane", n_views=3, width=80, height=64, sources=True)
+    scene = read_workspace(ws)
+    files = {}
+    for i, v in enumerate(scene.views):  # labels = the exact plane depth, at the image size
+        d = plane_depth(v.K, v.extrinsic, v.height, v.width).astype(np.float32)
+        files[(0, i)] = tmp_path / f"{i}.npz"
+        np.savez(files[(0, i)], depth=d, weight=np.ones_like(d))
+    del files[(0, 2)]
+    data = MVSDataset([scene], 2, 32, 32, max_size, seed=4, pseudo=files)
+    for k in range(len(data)):
+        s = data[k]
+        ref = int(s["ref_index"])
+        if ref == 2:
+            assert s["pseudo_depth"].abs().sum() == 0 and s["pseudo_weight"].abs().sum() == 0
+            continue
+        E = s["cam_from_world"][0].double().numpy()
+        want = plane_depth(s["K"][0].double().numpy(), E, 32, 32)
+        got = s["pseudo_depth"].numpy()
+        assert got.shape == (32, 32) and (s["pseudo_weight"] == 1).all()
+        rel = np.abs(got - want) / want
+        if max_size == 0:  # no resize: the crop itself
+            assert rel.max() < 1e-5
+        else:  # 80 → 60 wide: nearest label pixel, under one source pixel of slope away
+            slope = max(np.abs(np.diff(want, axis=a)).max() for a in (0, 1)) / want.min()
+            assert rel.max() < 2 * slope and rel.mean() < slope
+
+
+# -- labels of a synthetic scene against its GT ---------------------------------------------------
+
+
+@pytest.fixture(scope="module")
+def synthetic(tmp_path_factory: pytest.TempPathFactory) -> Path:
+    from patchrecon.synthetic import generate
+
+    out = tmp_path_factory.mktemp("syn") / "rich"
+    return generate("rich", out, seed=7, num_views=6, width=160, height=128)
+
+
+@pytest.fixture
+def eager(monkeypatch: pytest.MonkeyPatch) -> None:
+    """No torch.compile of the cost-volume kernels (its first call costs ~20 s; eager is exact)."""
+    from patchrecon.models import fasttaps
+
+    monkeypatch.setitem(fasttaps._STATE, "enabled", False)
+    monkeypatch.setattr(fasttaps, "set_enabled", lambda enabled: None)
+
+
+def _label_conf() -> PipelineConfig:
+    conf = PipelineConfig()
+    conf.selfsup.max_image_size = 160
+    return conf
+
+
+def test_pseudo_labels_lie_within_1pc_of_gt(synthetic: Path, tmp_path: Path, eager: None) -> None:
+    from patchrecon.runtime import load_weights
+
+    ws = tmp_path / "ws"
+    shutil.copytree(synthetic / "images", ws / "images")
+    shutil.copy(synthetic / "scene.json", ws / "scene.json")
+    shutil.copytree(synthetic / "gt_colmap", ws / "sparse")  # GT-camera SfM points with tracks
+    conf = _label_conf()
+    w = load_weights("default", conf.model)
+    files, summary = pseudo.make_labels(conf, Workspace(ws), w.model, torch.device("cpu"), {"round": 1})
+    scene = Scene.from_json(ws / "scene.json")
+    assert sorted(files) == list(range(len(scene)))
+    right = {pseudo.FUSED: [], pseudo.SFM: []}
+    for i, path in files.items():
+        z = np.load(path)
+        gt = read_pfm(synthetic / "gt_depth" / f"{scene.views[i].stem}.pfm")
+        assert z["depth"].shape == gt.shape  # 160 px: the labels are at the image size
+        for kind, hits in right.items():
+            m = (z["kind"] == kind) & (gt > 0)
+            assert (z["weight"][m] > 0).all() and (z["depth"][z["weight"] == 0] == 0).all()
+            hits.append(np.abs(z["depth"][m] - gt[m]) / gt[m] < 0.01)
+    fused, sfm = np.concatenate(right[pseudo.FUSED]), np.concatenate(right[pseudo.SFM])
+    # measured: 0.92 of 16 % of the pixels (fused; bf16 labels or N2 2 at 1 % gave 0.78–0.89), and
+    # 1.00 of the 16 000 SfM pixels (GT points: within 0.3 % on 0.84, the rest is rounding to pixels)
+    assert summary["fused_share"] > 0.1 and fused.mean() >= 0.9, (summary, fused.mean())
+    assert len(sfm) > 5000 and sfm.mean() >= 0.99
+    again, _ = pseudo.make_labels(conf, Workspace(ws), None, torch.device("cpu"), {"round": 1})
+    assert again == files  # a finished pass is reused (no network needed)
+
+
+# -- selfsupervise does real work -----------------------------------------------------------------
+
+
+def _adapt_conf(steps: int, start: Path, lr: float = 1e-2) -> PipelineConfig:
+    conf = tiny_conf()
+    sc = conf.selfsup
+    sc.weights, sc.steps, sc.height, sc.width, sc.max_image_size = str(start), steps, 64, 64, 0
+    sc.eval_views, sc.checkpoint_every, sc.lr = 4, 0, lr
+    return conf
+
+
+def _start(path: Path) -> Path:
+    """A random tiny network saved as the adaptation's start checkpoint."""
+    from patchrecon.models.registry import build_model, save_checkpoint
+
+    model_conf = tiny_conf().model
+    torch.manual_seed(0)
+    return save_checkpoint(path, build_model(model_conf), model_conf, 0)
+
+
+def _weights_changed(path: Path, start: Path) -> float:
+    a, b = (torch.load(p, weights_only=True)["model"] for p in (path, start))
+    return max(float((a[k].float() - v.float()).abs().max()) for k, v in b.items() if v.is_floating_point())
+
+
+def test_selfsupervise_lowers_the_loss_and_changes_the_weights(tmp_path: Path) -> None:
+    ws = make_plane_scene(tmp_path / "ws", n_views=4, sources=True)
+    start = _start(tmp_path / "start.pt")
+    path = selfsup.main(_adapt_conf(16, start), ws)
+    s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
+    # measured: 0.2743 → 0.2539 (−7.4 %; lr 2e-2 diverges, 5e-3 gives −1 %); a trainer that does not
+    # step keeps the loss exactly
+    assert s["steps"] == 16 and s["loss_after"] < 0.95 * s["loss_before"], s
+    assert _weights_changed(path, start) > 1e-3
+
+
+def test_a_noop_trainer_fails_that_check(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from patchrecon.train import Trainer
+
+    ws = make_plane_scene(tmp_path / "ws", n_views=4, sources=True)
+    start = _start(tmp_path / "start.pt")
+    monkeypatch.setattr(Trainer, "step", lambda self, batch: {"total": 0.0})
+    path = selfsup.main(_adapt_conf(3, start), ws)
+    s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
+    assert not s["loss_after"] < 0.95 * s["loss_before"] and _weights_changed(path, start) == 0.0
+
+
+def test_two_pseudo_label_rounds_relabel_with_the_student(synthetic: Path, tmp_path: Path,
+                                                          eager: None) -> None:
+    ws = tmp_path / "ws"
+    shutil.copytree(synthetic / "images", ws / "images")
+    shutil.copy(synthetic / "scene.json", ws / "scene.json")
+    conf = _label_conf()
+    conf.loss.w_feature = 0.0
+    sc = conf.selfsup
+    sc.steps, sc.pseudo_rounds, sc.height, sc.width, sc.eval_views, sc.lr = 2, 2, 64, 96, 1, 1e-3
+    sc.max_image_size = 128
+    conf.train.num_sources, conf.train.bf16, conf.depth.num_views = 2, False, 3
+    path = selfsup.main(conf, ws)
+    s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
+    assert [r["round"] for r in s["pseudo_rounds"]] == [1, 2] and s["steps"] == 2
+    assert all(r["fused_share"] > 0.05 for r in s["pseudo_rounds"]), s["pseudo_rounds"]  # measured 0.08
+    meta = json.loads((ws / "pseudo" / "labels.json").read_text())
+    assert meta["round"] == 2 and meta["step"] == 1  # round 2 labelled by the student of step 0
+    with open(ws / "logs" / "selfsup_log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [0, 1] and all(float(r["pseudo"]) > 0 for r in rows)
+    from patchrecon.runtime import DEFAULT_WEIGHTS
+
+    assert _weights_changed(path, DEFAULT_WEIGHTS) > 1e-5
+
+
+def test_train_does_not_import_selfsup() -> None:
+    tree = ast.parse((REPO / "patchrecon" / "train.py").read_text())
+    names = [a.name for n in ast.walk(tree) if isinstance(n, ast.Import) for a in n.names]
+    names += [n.module or "" for n in ast.walk(tree) if isinstance(n, ast.ImportFrom)]
+    assert not [n for n in names if "selfsup" in n or "pseudo" in n], names
+
+
+def test_an_interrupted_self_training_continues_with_the_next_round(tmp_path: Path) -> None:
+    ws = make_plane_scene(tmp_path / "ws", n_views=3, sources=True)
+    start = _start(tmp_path / "start.pt")
+    conf = _adapt_conf(2, start)
+    conf.selfsup.pseudo_rounds, conf.selfsup.eval_views = 1, 1
+    selfsup.main(conf, ws)
+    assert json.loads((ws / "pseudo" / "labels.json").read_text())["round"] == 1
+    # as if killed at the end of round 1 of 2: the finished file becomes the progress file
+    (ws / "checkpoints" / "adapted.pt").rename(ws / "checkpoints" / "adapting.pt")
+    conf = _adapt_conf(4, start)
+    conf.selfsup.pseudo_rounds, conf.selfsup.eval_views = 2, 1
+    selfsup.main(conf, ws)
+    meta = json.loads((ws / "pseudo" / "labels.json").read_text())
+    assert (meta["round"], meta["step"]) == (2, 2)  # round 2 labelled by the resumed network
+    assert torch.load(ws / "checkpoints" / "adapted.pt", weights_only=True)["step"] == 4
+    with open(ws / "logs" / "selfsup_log.csv", newline="") as f:
+        assert [int(r["step"]) for r in csv.DictReader(f)] == [0, 1, 2, 3]
+    s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
+    assert [r["round"] for r in s["pseudo_rounds"]] == [2]
