@@ -106,10 +106,13 @@ class ViewsConfig:
     range_from_sources: bool = True
     """Depth range also from the sources' sparse points that project into the view (weak texture:
     a view's own points cluster on its few textured spots)."""
-    ground_near: bool = True
+    ground_near: bool = False
     """The near end of a view's range also reaches the ground it sees (the plane under the cameras
     through the lowest sparse points): outdoors the gravel or lawn in front of the camera has no SfM
-    points, and a range from the points alone starts behind it."""
+    points, and a range from the points alone starts behind it. Off by default: on Sceaux (near end
+    7.3 → 4.5) the fused cloud covered less of the photos' lower third (0.41 → 0.39, confidence
+    filter off), the wider range coarsening the hypotheses; held-out synthetic abs-rel improved
+    (weak 0.146 → 0.108) while F@2 moved by ±0.006."""
     max_depth_ratio: float = 10.0
     """``ground_near`` lowers the near end at most to far / this."""
 
@@ -269,10 +272,12 @@ class DepthConfig:
     """'cpu' or 'cuda'."""
     keep_out_of_range: bool = False
     """Keep depths outside the view's [depth_min, depth_max] (default: they become 0 = invalid)."""
-    confidence: str = "stages"
-    """The confidence written beside each depth map: 'stages' (the product of the cascade stages'
-    confidences) or 'final' (the last stage's only: with 8 hypotheses it is above 0.5 on 96–99 % of
-    the pixels of held-out synthetic scenes, right or wrong). Held-out (seed 951, 12 views): AUC vs
+    confidence: str = "final"
+    """The confidence written beside each depth map: 'final' (the last stage's: with 8 hypotheses it
+    is above 0.5 on 96–99 % of the pixels of held-out synthetic scenes, right or wrong) or 'stages'
+    (the product of the cascade stages' confidences; the Sceaux sky drops from 96 % to 15 % above
+    0.5, but the share of the photos' lower third the fused cloud covers falls 0.39 → 0.34, so it is
+    not the default). Held-out (seed 951, 12 views): AUC vs
     |error| < 1 % final 0.745–0.775, stages 0.744–0.774; share of correct depths among those above
     0.5: final 0.59/0.21/0.83/0.17, stages 0.65/0.28/0.85/0.23 (rich/weak/facade/hard). The fused
     F@2 mm does not move (rich 0.514 → 0.514, weak 0.206 → 0.205): the multi-view check decides."""

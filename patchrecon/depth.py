@@ -148,7 +148,7 @@ def view_inputs(ws: Workspace, scene: Scene, i: int, conf: DepthConfig,
 
 @torch.inference_mode()
 def predict(model: torch.nn.Module, inp: ViewInputs, device: torch.device, bf16: bool,
-            confidence: str = "stages") -> tuple[np.ndarray, np.ndarray]:
+            confidence: str = "final") -> tuple[np.ndarray, np.ndarray]:
     """(depth (h, w), confidence (h, w)) float32 numpy; non-finite values become 0.
 
     ``confidence``: 'final' (the last stage's probability mass around its depth) or 'stages' (the

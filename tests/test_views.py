@@ -260,7 +260,7 @@ def test_near_end_of_the_range_reaches_the_ground_without_points():
                         sizes=np.array([[640, 480]] * 3), points=wall,
                         obs_point=np.tile(np.arange(300), 3), obs_image=np.repeat(np.arange(3), 300))
     plain = select_views(model, ViewsConfig(ground_near=False))
-    ground = select_views(model, ViewsConfig())
+    ground = select_views(model, ViewsConfig(ground_near=True))
     assert all(v.depth_min > 7 for v in plain.views)  # from the wall's points only
     assert all(2.2 < v.depth_min < 2.3 for v in ground.views)  # 2.99 × (1 − 0.25), ≥ far / 10
     assert ground.meta["ground_near_views"] == 3
