@@ -128,14 +128,10 @@ def _write_view(ws: Workspace, view: View, depth_scale: float, noise: float, rng
 
 
 def sample_points(path: Path, max_points: int = 2_000_000) -> np.ndarray:
-    """Every k-th point (at most ``max_points``, (N, 3)) of a patchrecon fused.ply, memory-mapped."""
-    from patchrecon.io.ply import _vertex_dtype
+    """At most ``max_points`` points (N, 3), evenly strided, of a fused.ply (read in chunks)."""
+    from patchrecon.io.ply import read_ply
 
-    with open(path, "rb") as f:
-        offset = f.read(4096).index(b"end_header\n") + len(b"end_header\n")
-    data = np.memmap(path, dtype=_vertex_dtype(True, True), mode="r", offset=offset)
-    sub = data[::max(1, len(data) // max_points)]
-    return np.stack([sub["x"], sub["y"], sub["z"]], 1).astype(np.float64)
+    return read_ply(path, max_points=max_points)["xyz"]
 
 
 def run_fusion(ws: Path, conf) -> dict:
