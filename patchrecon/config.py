@@ -242,7 +242,11 @@ class SelfSupConfig:
     pseudo_rounds: int = 0
     """Pseudo-label self-training rounds (0: photometric objective only). Round 1: the start network's
     depth → pseudo-labels (``patchrecon.pseudo``) → adaptation with ``loss.w_pseudo``; round r + 1
-    recomputes the labels with round r's network. The ``steps`` are split evenly over the rounds."""
+    recomputes the labels with round r's network. The ``steps`` are split evenly over the rounds.
+    Off by default: on held-out weak scenes (seeds 901, 906; 8 views 320×240, 40 steps of 160×128,
+    no feature term; 2 training seeds each) depth within 1 % went 0.195 (no adaptation) → 0.215
+    (photometric) → 0.217 (1 round) → 0.219 (2 rounds): the rounds' gain is within the run-to-run
+    spread (up to 0.01 between seeds). Each round adds one labelling pass (~12 s for those 8 views)."""
     pseudo_min_views: int = 3
     """N2 of the fusion test that confirms a pixel as a pseudo-label (0: fusion's per-pixel rule,
     ``fusion.rule``); the other thresholds are ``fusion``'s but for ``pseudo_max_depth_error``.

@@ -53,9 +53,9 @@ def test_pseudo_term_is_weighted_masked_and_compares_every_stage_at_the_label_pi
     loss.backward()
     assert coarse.grad is not None and coarse.grad.abs().sum() > 0
     weight[0, 5, 6] = 0.0  # the wrong label switched off
-    assert float(pseudo_loss(coarse, label, weight)) == 0.0
+    assert float(pseudo_loss(coarse, label, weight).detach()) == 0.0
     empty = pseudo_loss(coarse, label, torch.zeros_like(label))
-    assert float(empty) == 0.0 and empty.requires_grad
+    assert float(empty.detach()) == 0.0 and empty.requires_grad
 
 
 def test_unsupervised_loss_adds_the_pseudo_term_only_with_labels_and_weight() -> None:
