@@ -4,7 +4,8 @@
 ``density_quantile`` removed → vertices farther than ``trim_distance`` point spacings from every
 point removed (the extrapolated "balloon" and skirt of open scenes) → vertices seen by fewer than
 ``min_views`` cameras removed → optionally cropped to the enlarged robust bounding box of the points
-→ ``mesh.ply`` (colours interpolated from the points). A cloud without normals gets them estimated and oriented toward the nearest camera of
+→ ``mesh.ply`` (colours interpolated from the points). A cloud without normals gets them estimated
+and oriented toward the nearest camera of
 ``scene.json`` (or, without one, made consistent and pointing away from the centroid).
 """
 

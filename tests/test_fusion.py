@@ -281,7 +281,8 @@ def test_validated_depth_maps_are_the_kept_pixels_with_their_support(tmp_path):
     ws = bench.make_workspace(tmp_path / "ws", 6, 80, 60, arc=40, spheres=(), noise=0.002)
     scene = Scene.from_json(ws.scene_json)
     store = MapStore(ws, scene)
-    depth, views = fusion.validated_depth(store, 0, scene.views[0].sources, FusionConfig(min_consistent_views=2))
+    conf = FusionConfig(min_consistent_views=2)
+    depth, views = fusion.validated_depth(store, 0, scene.views[0].sources, conf)
     gt, _ = bench.render_depth(scene.views[0].K, scene.views[0].cam_from_world, 80, 60, ())
     kept = depth > 0
     assert kept.mean() > 0.8 and (views[kept] >= 3).all() and (views[~kept] == 0).all()

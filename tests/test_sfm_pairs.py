@@ -1,5 +1,5 @@
 """Known-camera matching: frustum pair selection (sfm/pairs.py), epipolar candidate windows and
-matches (sfm/known.py), and the known-camera path with both modes on a small rendered scene."""
+matches (sfm/epipolar.py), and the known-camera path with both modes on a small rendered scene."""
 
 from __future__ import annotations
 
@@ -9,7 +9,7 @@ import pytest
 from patchrecon import sfm
 from patchrecon.errors import PatchreconError
 from patchrecon.io.colmap import read_model
-from patchrecon.sfm.known import _features, band_candidates, epipolar_matches
+from patchrecon.sfm.epipolar import _features, band_candidates, epipolar_matches
 from patchrecon.sfm.pairs import (
     axis_angles,
     frustum_pairs,

@@ -19,7 +19,9 @@ def run(
     adapt: bool = typer.Option(True, "--adapt/--no-adapt", help="Self-supervise the network on the scene."),
     weights: str = typer.Option(None, "--weights", help="Start checkpoint: path, 'default', 'none'."),
     mesh: bool = typer.Option(False, "--mesh", help="Also build a Poisson mesh (mesh.ply)."),
-    min_consistent_views: int = typer.Option(None, "--min-consistent-views", help="N2 of fusion, everywhere (default: per pixel, from the views that see it)."),
+    min_consistent_views: int = typer.Option(
+        None, "--min-consistent-views",
+        help="N2 of fusion, everywhere (default: per pixel, from the views that see it)."),
     max_reproj_error: float = typer.Option(None, "--max-reproj-error", help="Fusion: pixels."),
     max_depth_error: float = typer.Option(None, "--max-depth-error", help="Fusion: relative depth."),
     conf_threshold: float = typer.Option(None, "--conf-threshold", help="Fusion: minimum confidence."),

@@ -128,7 +128,8 @@ def reduce_points(points: np.ndarray, density: float, seed: int = 0,
     """Indices of a subset in which no two points are within ``density`` (DTU's reducePts_haa).
 
     Points are visited in a random order (``seed``), or by ascending ``priority`` (N,) (ties in the
-    random order); a visited point that is still present removes its neighbours within ``density``. Computed exactly, in parallel rounds: a point is kept when
+    random order); a visited point that is still present removes its neighbours within ``density``.
+    Computed exactly, in parallel rounds: a point is kept when
     it comes first in the order among its undecided neighbours (this equals the sequential result).
 
     Example:

@@ -110,7 +110,8 @@ def _fuse_chunk(store: MapStore, i: int, K: np.ndarray, depth: np.ndarray, idx: 
     ref_idx, P = idx[keep], P[:, keep]
     ref_footprint = P[2] / np.float32(np.sqrt(abs(K[0, 0] * K[1, 1])))
     trips_k = [(s, t.depth[keep], t.pixel[keep], t.uv[:, keep],
-                t.footprint[keep] >= conf.merge_finer * ref_footprint) for s, t in zip(sources, trips, strict=True)]
+                t.footprint[keep] >= conf.merge_finer * ref_footprint)
+               for s, t in zip(sources, trips, strict=True)]
     count = np.ones(len(ref_idx), np.int32)
     depth_sum = P[2].astype(np.float64)
     colors = store.colors(i)[ref_idx].astype(np.float32)

@@ -23,7 +23,7 @@ SPATIAL_MIN_GPS_SHARE = 0.5
 KNOWN_PAIR_SELECTIONS = ("frustum", "matcher")
 """``SfMConfig.known_pair_selection`` values (pairs.py; the pycolmap matcher's own pairs)."""
 KNOWN_MATCHINGS = ("epipolar", "pycolmap")
-"""``SfMConfig.known_matching`` values (known.py's epipolar matcher; pycolmap's match + RANSAC)."""
+"""``SfMConfig.known_matching`` values (epipolar.py's matcher; pycolmap's match + RANSAC)."""
 
 
 def redirect_pycolmap_log(logs_dir: Path) -> None:
