@@ -12,6 +12,7 @@ import torch
 
 from patchrecon import data
 from patchrecon.errors import PatchreconError
+from patchrecon.io import mvsnet
 from patchrecon.scene import Scene, View
 from patchrecon.synthetic.cameras import look_at
 
@@ -239,7 +240,6 @@ def test_fit_K_to_quarter_resolution_cams() -> None:
 
 def _export_mvsnet(plane: Path, root: Path, layout: str, cam_format: str = "mvsnet") -> Scene:
     """Write the plane scene as BlendedMVS / generic MVSNet / DTU-training layout (GT depth traps too)."""
-    mvsnet = pytest.importorskip("patchrecon.io.mvsnet")
     scene = Scene.from_json(plane / "scene.json")
     n = len(scene.views)
     pairs = {i: ([(i + k) % n for k in (1, 2, 3)], [3.0, 2.0, 1.0]) for i in range(n)}

@@ -1,6 +1,7 @@
 """COLMAP dense .bin maps and point-cloud PLY files: byte layout and round trips."""
 
 import numpy as np
+import open3d as o3d
 import pytest
 
 from patchrecon.errors import PatchreconError
@@ -70,7 +71,6 @@ def test_ply_round_trip_with_normals_and_colours(tmp_path):
 
 
 def test_ply_streaming_writer_and_open3d_interop(tmp_path):
-    o3d = pytest.importorskip("open3d")
     xyz, nrm, rgb = _cloud(30)
     with PlyWriter(tmp_path / "s.ply") as w:
         w.append(xyz[:10], nrm[:10], rgb[:10])

@@ -6,6 +6,7 @@ import itertools
 import json
 
 import numpy as np
+import pycolmap
 import pytest
 
 from patchrecon.config import ViewsConfig
@@ -54,7 +55,6 @@ def slow_covisibility(centers, points, obs_point, obs_image, conf):
 
 def synthetic_workspace(tmp_path, num_points=60, track_length=5, frames=6, width=64, height=48):
     """A workspace with pycolmap's synthetic PINHOLE reconstruction in sparse/ and stand-in images."""
-    pycolmap = pytest.importorskip("pycolmap")
     o = pycolmap.SyntheticDatasetOptions()
     o.num_points3D, o.track_length, o.num_frames_per_rig = num_points, track_length, frames
     o.camera_model_id = pycolmap.CameraModelId.PINHOLE
