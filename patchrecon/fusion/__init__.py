@@ -33,7 +33,6 @@ from ..utils import timed
 from ..workspace import Workspace
 from .geometry import (
     Source,
-    check_source,
     reference_points,
     relative_pose,
     round_trip,
@@ -44,7 +43,7 @@ from .merge import Cloud, remove_outliers, voxel_merge, write_cloud
 from .rules import get_rule, min_views
 from .store import MapStore, view_K
 
-__all__ = ["MapStore", "check_source", "fuse_scene", "fuse_view", "main", "relative_pose",
+__all__ = ["MapStore", "fuse_scene", "fuse_view", "main", "relative_pose",
            "sample_bilinear", "sparse_hint", "validated_depth"]
 
 CHUNK = 1 << 19
@@ -55,14 +54,15 @@ def fuse_view(store: MapStore, i: int, sources: list[int], conf: FusionConfig,
               consumed: dict[int, np.ndarray] | None = None) -> tuple[Cloud, np.ndarray]:
     """Points of reference view ``i`` checked against ``sources`` → (Cloud, kept (H·W,) bool).
 
-    ``consumed``: view index → (H·W,) bool of pixels already merged into a point; the reference's
-    consumed pixels are skipped, and the source pixels that agree with a kept pixel are marked.
+    ``consumed``: view index → (H·W,) bool of pixels already merged into a point (a view gets its
+    entry when first marked); the reference's consumed pixels are skipped, and the source pixels
+    that agree with a kept pixel are marked.
     """
     view, depth = store.scene.views[i], store.depth(i)
     K = view_K(view, depth)
     candidates = (depth > 0) & (store.confidence(i, depth.shape) > conf.conf_threshold)
     candidates = candidates.reshape(-1) & store.has_signal(i, conf.min_signal)
-    if consumed is not None:
+    if consumed is not None and i in consumed:
         candidates &= ~consumed[i]
     src = [_source(store, s, view) for s in sources]
     kept = np.zeros(depth.size, bool)
@@ -124,7 +124,7 @@ def _fuse_chunk(store: MapStore, i: int, K: np.ndarray, depth: np.ndarray, idx: 
         colors[a] += sample_colors(store.colors(s.index), s.depth.shape, uv[0, a], uv[1, a])
         normals[a] += store.normals(s.index)[pix[a]]
         if consumed is not None:  # a source that sees the surface finer keeps its own, denser points
-            consumed[s.index][pix[a & coarser]] = True
+            consumed.setdefault(s.index, np.zeros(s.depth.size, bool))[pix[a & coarser]] = True
     fused = (depth_sum / count).astype(np.float32)
     P = P * (fused / np.maximum(P[2], 1e-12))[None]
     return _to_world(store.scene.views[i], P, normals, colors / count[:, None], count), ref_idx
@@ -163,14 +163,14 @@ def fuse_scene(scene: Scene, ws: Workspace, conf: FusionConfig, out: Path) -> di
     """Fuse every view with a depth map into the PLY ``out``; returns counts for the summary."""
     store = MapStore(ws, scene, capacity=conf.num_sources + 2, normal_radius=conf.normal_radius)
     plan, missing = plan_views(scene, store, conf)
-    consumed = {i: np.zeros(store.depth(i).size, bool) for i in plan} if conf.merge else None
+    consumed: dict[int, np.ndarray] | None = {} if conf.merge else None
     shares: dict[str, float] = {}
     parts = []
     with Progress(console=console, transient=True) as bar:
         task = bar.add_task("fusing", total=len(plan))
         for i, sources in plan.items():
             part, kept = fuse_view(store, i, sources, conf, consumed)
-            covered = kept | consumed[i] if consumed is not None else kept
+            covered = kept | consumed[i] if consumed is not None and i in consumed else kept
             shares[scene.views[i].stem] = round(float(covered.mean()), 4)
             parts.append(part)
             bar.advance(task)

@@ -179,12 +179,3 @@ def round_trip(P_ref: np.ndarray, u_ref: np.ndarray, v_ref: np.ndarray, K_ref: n
     d_back = np.where(good, B[2], 0).astype(np.float32)
     footprint = z_src / np.float32(np.sqrt(abs(src.K[0, 0] * src.K[1, 1])))
     return RoundTrip(good, d_back, reproj, rel, pixel, np.stack([us, vs]), footprint, sees)
-
-
-def check_source(P_ref: np.ndarray, u_ref: np.ndarray, v_ref: np.ndarray, depth_src: np.ndarray,
-                 K_ref: np.ndarray, K_src: np.ndarray, src_from_ref: tuple, max_reproj_error: float,
-                 max_depth_error: float) -> tuple[np.ndarray, np.ndarray]:
-    """(consistent (N,) bool, d' (N,) float32, 0 where not consistent): ``round_trip`` in short."""
-    r = round_trip(P_ref, u_ref, v_ref, K_ref, Source(depth_src, K_src, src_from_ref),
-                   max_reproj_error, max_depth_error)
-    return r.good, r.depth
