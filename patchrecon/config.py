@@ -336,6 +336,11 @@ class FusionConfig:
     outlier_std: float = 3.0
     """A point is removed when its mean neighbour distance exceeds the cloud's mean by this many
     standard deviations (conservative: 2.0 is Open3D's usual example)."""
+    cluster_views: int = 100
+    """Scenes with more views than this are fused in co-visibility clusters of at most this many
+    reference views (``patchrecon.clusters``): each cluster's points are voxel-merged, cleaned of
+    outliers and written before the next, so memory follows the cluster, not the scene; its
+    references' sources may lie in the neighbouring clusters (the overlap). 0: one cluster."""
 
 
 @dataclass
@@ -361,6 +366,31 @@ class MeshConfig:
 
 
 @dataclass
+class ExecutorConfig:
+    """Where the per-view work of ``depth`` and ``fuse`` runs (``patchrecon.executor``)."""
+
+    name: str = "local"
+    """'local' (in this process, one view after another; the default, no extra service) or 'ray'
+    (tasks on a Ray cluster: ``pip install 'patchrecon[distributed]'``)."""
+    address: str = ""
+    """Ray: the cluster to join, 'auto' (the one started on this machine by `ray start`) or HOST:PORT;
+    empty: the ``RAY_ADDRESS`` environment variable, else a private Ray instance on this machine that
+    lives as long as the stage."""
+    num_workers: int = 0
+    """Ray: views processed at once (one CPU each); 0: every CPU of the cluster (of this machine for a
+    private instance)."""
+    object_store_mb: int = 256
+    """Ray, private instance only: object-store memory in MiB (the weights and fusion's per-view
+    points pass through it; Ray spills to disk beyond it)."""
+    max_retries: int = 0
+    """Ray: times a view is resubmitted when its worker dies (0: the view is reported lost and a rerun
+    computes it; finished views are never recomputed)."""
+    temp_dir: str = ""
+    """Ray, private instance only: its session and logs folder (empty: a fresh one under /tmp, removed
+    when the instance stops)."""
+
+
+@dataclass
 class PipelineConfig:
     sfm: SfMConfig = field(default_factory=SfMConfig)
     views: ViewsConfig = field(default_factory=ViewsConfig)
@@ -371,6 +401,7 @@ class PipelineConfig:
     depth: DepthConfig = field(default_factory=DepthConfig)
     fusion: FusionConfig = field(default_factory=FusionConfig)
     mesh: MeshConfig = field(default_factory=MeshConfig)
+    executor: ExecutorConfig = field(default_factory=ExecutorConfig)
     notes: list[str] = field(default_factory=list)
     """What the run changed by itself (e.g. 'feature loss off: no VGG-16 weights')."""
 

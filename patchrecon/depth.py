@@ -23,9 +23,10 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .config import DepthConfig, ModelConfig
+from .config import DepthConfig, ExecutorConfig, ModelConfig
 from .data import read_image, resize_scale
 from .errors import PatchreconError
+from .executor import Executor, open_executor
 from .io.colmap_dense import dense_map_name, write_colmap_array
 from .io.pfm import write_pfm
 from .log import console, logger
@@ -200,8 +201,39 @@ def write_view(paths: dict[str, Path], depth: np.ndarray, conf: np.ndarray, K: n
     write_colmap_array(paths["colmap_normal"], normals_from_depth(depth, K))
 
 
-def main(conf: DepthConfig, model_conf: ModelConfig, ws: Path, overwrite: bool = False) -> Path:
-    """Depth maps of every view of the workspace; returns the ``depth/`` folder."""
+@dataclass
+class DepthJob:
+    """What every view's task needs; sent to the workers once (``patchrecon.executor``)."""
+
+    ws: Workspace
+    scene: Scene
+    conf: DepthConfig
+    model: torch.nn.Module
+    device: torch.device
+    bf16: bool
+    fallback: tuple[float, float] | None
+    """The scene's depth range, for views without their own."""
+
+
+def depth_view(job: DepthJob, i: int) -> dict:
+    """Depth of view ``i`` written into the workspace (atomically; the view is done when its five files
+    exist) → {'dropped': out-of-range pixels}, or {'skipped': why} for an unusable view."""
+    try:
+        inp = view_inputs(job.ws, job.scene, i, job.conf, job.fallback)
+    except UnusableView as e:
+        return {"skipped": str(e)}
+    depth, confidence = predict(job.model, inp, job.device, job.bf16, job.conf.confidence)
+    dropped = _drop_out_of_range(depth, confidence, inp.depth_range, job.conf.keep_out_of_range)
+    write_view(output_paths(job.ws, job.scene.views[i]), depth, confidence, inp.K_ref)
+    return {"dropped": dropped}
+
+
+def main(conf: DepthConfig, model_conf: ModelConfig, ws: Path, overwrite: bool = False,
+         executor: ExecutorConfig | Executor | None = None) -> Path:
+    """Depth maps of every view of the workspace; returns the ``depth/`` folder.
+
+    ``executor``: where the views run (default local); views whose worker died are reported lost
+    (PatchreconError after the others are written): a rerun computes only what is missing."""
     ws = Workspace(ws)
     scene = Scene.from_json(ws.scene_json)
     fill_sources(scene, conf.num_views - 1)
@@ -210,43 +242,46 @@ def main(conf: DepthConfig, model_conf: ModelConfig, ws: Path, overwrite: bool =
     if not todo:
         logger.info(f"depth maps of all {len(scene)} views exist (--overwrite to redo them)")
         return ws.depth
-    with timed() as info:
-        result = _run(conf, model_conf, ws, scene, paths, todo)
+    with timed() as info, open_executor(executor) as ex:
+        result = _run(conf, model_conf, ws, scene, todo, ex)
     ws.update_summary("depth", {**info, **result})
+    if result["lost"]:
+        raise PatchreconError(f"depth: {len(result['lost'])} of {len(todo)} views lost ("
+                              f"{result['lost_reason']}): {', '.join(result['lost'][:10])}; the others are "
+                              "written: rerun the same command to compute the rest")
     return ws.depth
 
 
-def _run(conf: DepthConfig, model_conf: ModelConfig, ws: Workspace, scene: Scene, paths: list[dict],
-         todo: list[int]) -> dict:
+def _run(conf: DepthConfig, model_conf: ModelConfig, ws: Workspace, scene: Scene, todo: list[int],
+         ex: Executor) -> dict:
     from rich.progress import BarColumn, MofNCompleteColumn, Progress, TextColumn, TimeElapsedColumn
 
     device = setup_device(conf.device)
     w = load_weights(conf.weights, model_conf, ws.checkpoints)
-    model = w.model.to(device).eval()
     bf16 = conf.bf16 and bf16_supported(device)
-    fallback, skipped, dropped = scene_range(scene), [], 0
+    job = DepthJob(ws, scene, conf, w.model.to(device).eval(), device, bf16, scene_range(scene))
+    skipped, lost, reason, dropped = [], [], "", 0
     logger.info(f"depth for {len(todo)} of {len(scene)} views, N1 = {conf.num_views}, weights {w.source}, "
-                f"bf16 {'on' if bf16 else 'off'}")
+                f"bf16 {'on' if bf16 else 'off'}, executor {ex.name}")
     columns = (TextColumn("[bold]depth"), BarColumn(), MofNCompleteColumn(), TimeElapsedColumn(),
                TextColumn("{task.fields[name]}"))
     with Progress(*columns, console=console) as bar:
         task = bar.add_task("depth", total=len(todo), name="")
-        for i in todo:
-            view = scene.views[i]
-            bar.update(task, name=view.name)
-            try:
-                inp = view_inputs(ws, scene, i, conf, fallback)
-            except UnusableView as e:
-                logger.warning(f"skipping {e}")
-                skipped.append(view.name)
-                bar.advance(task)
-                continue
-            depth, confidence = predict(model, inp, device, bf16, conf.confidence)
-            dropped += _drop_out_of_range(depth, confidence, inp.depth_range, conf.keep_out_of_range)
-            write_view(paths[i], depth, confidence, inp.K_ref)
-            bar.advance(task)
-    return {"views": len(scene), "computed": len(todo) - len(skipped), "skipped": skipped,
-            "weights": w.source, "num_views": conf.num_views, "out_of_range_pixels": dropped,
+        for out in ex.map(depth_view, todo, shared=job):
+            name = scene.views[out.item].name
+            bar.update(task, name=name, advance=1)
+            if out.lost:
+                logger.warning(f"{name}: lost ({out.lost})")
+                lost.append(name)
+                reason = reason or out.lost
+            elif "skipped" in out.result:
+                logger.warning(f"skipping {out.result['skipped']}")
+                skipped.append(name)
+            else:
+                dropped += out.result["dropped"]
+    return {"views": len(scene), "computed": len(todo) - len(skipped) - len(lost), "skipped": skipped,
+            "lost": lost, "lost_reason": reason, "executor": ex.name, "weights": w.source,
+            "num_views": conf.num_views, "out_of_range_pixels": dropped,
             "notes": [w.note] if w.note else []}
 
 

@@ -81,5 +81,17 @@ def remove_outliers(cloud: Cloud, neighbors: int, std_ratio: float) -> tuple[Clo
 
 def write_cloud(cloud: Cloud, path: Path) -> None:
     """Binary PLY: x y z nx ny nz red green blue views (views: uchar, capped at 255)."""
-    with PlyWriter(path, extras={"views": "u1"}) as w:
-        w.append(cloud.xyz, cloud.normals, cloud.colors, views=np.minimum(cloud.views, 255))
+    with cloud_writer(path) as w:
+        w.append_cloud(cloud)
+
+
+class CloudWriter(PlyWriter):
+    """A PlyWriter for Clouds appended piece by piece (the file appears when the block ends)."""
+
+    def append_cloud(self, cloud: Cloud) -> None:
+        self.append(cloud.xyz, cloud.normals, cloud.colors, views=np.minimum(cloud.views, 255))
+
+
+def cloud_writer(path: Path) -> CloudWriter:
+    """The PLY writer of fused clouds: x y z nx ny nz red green blue views."""
+    return CloudWriter(path, extras={"views": "u1"})
