@@ -9,7 +9,7 @@ from pathlib import Path
 
 from .config import PipelineConfig, preset, replace_path
 from .log import console
-from .pipeline import RunOptions, run
+from .pipeline import RunOptions, run, write_report
 
 
 @dataclass
@@ -49,7 +49,7 @@ def demo(out: Path, conf: PipelineConfig | None = None, scene: DemoScene | None 
     src = synthetic.generate(scene.preset, out / "scene", seed=scene.seed, num_views=scene.num_views,
                              width=scene.width, height=scene.height)
     ws = run(src / "images", out / "recon", conf, RunOptions(cameras=src / "gt_colmap", adapt=adapt,
-                                                                  overwrite=overwrite))
+                                                                  overwrite=overwrite, report=False))
     results = evaluate_demo(ws.root, src, scene)
     from .evaluation.report import print_report, write_json
 
@@ -58,6 +58,7 @@ def demo(out: Path, conf: PipelineConfig | None = None, scene: DemoScene | None 
     console.rule("demo: reconstruction vs exact ground truth")
     print_report(results)
     console.print(f"metrics → {out / 'metrics.json'}")
+    write_report(ws, metrics=results, gt_points=src / "gt_points.ply", units="mm")
     return results
 
 

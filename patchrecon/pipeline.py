@@ -11,8 +11,8 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import PipelineConfig, dump_yaml
-from .errors import PatchreconError
-from .log import console, logger
+from .errors import Interrupted, PatchreconError
+from .log import console, logger, recorded_warnings
 from .utils import peak_rss_mb
 from .workspace import Workspace
 
@@ -31,6 +31,8 @@ class RunOptions:
     """Also build a Poisson mesh."""
     overwrite: bool = False
     """Redo every stage instead of resuming."""
+    report: bool = True
+    """Write WS/report.html at the end (patchrecon.report; skipped with a warning without plotly)."""
 
 
 STAGES = ("sfm", "views", "selfsupervise", "depth", "fuse", "mesh")
@@ -38,7 +40,17 @@ STAGES = ("sfm", "views", "selfsupervise", "depth", "fuse", "mesh")
 
 def run(images: Path, out: Path, conf: PipelineConfig | None = None,
         opts: RunOptions | None = None) -> Workspace:
-    """Photos in ``images`` → reconstruction in ``out``. Returns the workspace."""
+    """Photos in ``images`` → reconstruction in ``out``. Returns the workspace.
+
+    One run at a time per folder (``Workspace.lock``); Ctrl-C raises ``Interrupted`` saying where
+    it stopped. A rerun continues from the finished stages and views."""
+    if not Path(images).is_dir():
+        raise PatchreconError(f"image folder {images} does not exist")
+    with Workspace(out).lock():
+        return _run(images, out, conf, opts)
+
+
+def _run(images: Path, out: Path, conf: PipelineConfig | None, opts: RunOptions | None) -> Workspace:
     conf = conf or PipelineConfig()
     opts = opts or RunOptions()
     images, out = Path(images), Path(out)
@@ -48,18 +60,76 @@ def run(images: Path, out: Path, conf: PipelineConfig | None = None,
     out.mkdir(parents=True, exist_ok=True)
     dump_yaml(conf, ws.config_yaml)
     t0 = time.perf_counter()
-    for stage in stages_for(opts):
-        logger.info(f"── {stage}")
-        STAGE_RUNNERS[stage](conf, images, ws, opts)
-        dump_yaml(conf, ws.config_yaml)  # stages may record notes (e.g. a switched-off loss term)
+    with recorded_warnings() as warnings:
+        for stage in stages_for(opts):
+            logger.info(f"── {stage}")
+            run_stage(stage, conf, images, ws, opts)
+            dump_yaml(conf, ws.config_yaml)  # stages may record notes (e.g. a switched-off loss term)
     summary = ws.read_summary()
     summary["run"] = {"seconds": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
-                      "stages": list(stages_for(opts))}
+                      "stages": list(stages_for(opts)), "warnings": warnings}
     from .workspace import write_json_atomic
 
     write_json_atomic(ws.summary_json, summary)
     print_summary(ws)
+    if opts.report:
+        write_report(ws)
     return ws
+
+
+def write_report(ws: Workspace, **kwargs) -> Path | None:
+    """WS/report.html (patchrecon.report.main with ``kwargs``), its path printed; a failure is a
+    warning, never the end of a finished run."""
+    from . import report
+
+    try:
+        path = report.main(ws.root, **kwargs)
+    except Exception as e:  # the reconstruction is done: the report must not fail the run
+        logger.warning(f"report.html not written: {e}")
+        return None
+    console.print(f"report → {path}")
+    return path
+
+
+def run_stage(stage: str, conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
+    """One stage of `run`; Ctrl-C inside it becomes ``Interrupted`` naming the stage and its progress."""
+    try:
+        STAGE_RUNNERS[stage](conf, images, ws, opts)
+    except KeyboardInterrupt as e:
+        raise Interrupted(where_stopped(conf, ws, stage)) from e
+
+
+def where_stopped(conf: PipelineConfig, ws: Workspace, stage: str) -> str:
+    """'stage depth (2 of 5 views done, stopped at view 002.png)': what an interrupted stage had done."""
+    try:
+        detail = PROGRESS[stage](conf, ws) if stage in PROGRESS else ""
+    except Exception:  # noqa: BLE001 - a half-written workspace must not hide the interruption
+        detail = ""
+    return f"stage {stage} ({detail})" if detail else f"stage {stage}"
+
+
+def _depth_progress(conf: PipelineConfig, ws: Workspace) -> str:
+    from .depth import output_paths
+    from .scene import Scene
+
+    views = Scene.from_json(ws.scene_json).views
+    done = [all(p.exists() for p in output_paths(ws, v).values()) for v in views]
+    at = next((v.name for v, d in zip(views, done, strict=True) if not d), None)
+    return f"{sum(done)} of {len(views)} views done" + (f", stopped at view {at}" if at else "")
+
+
+def _selfsup_progress(conf: PipelineConfig, ws: Workspace) -> str:
+    from .models.registry import read_checkpoint
+    from .selfsup import PARTIAL
+
+    partial = ws.checkpoints / PARTIAL
+    if not partial.exists():
+        return f"no progress checkpoint yet of {conf.selfsup.steps} steps"
+    return f"step {int(read_checkpoint(partial)['step'])} of {conf.selfsup.steps} kept in {partial}"
+
+
+PROGRESS = {"depth": _depth_progress, "selfsupervise": _selfsup_progress}
+"""Per stage: what an interrupted stage had done, read from the workspace."""
 
 
 def stages_for(opts: RunOptions) -> list[str]:
@@ -93,13 +163,13 @@ def _selfsupervise(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunO
 def _depth(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
     from . import depth
 
-    depth.main(conf.depth, conf.model, ws.root, overwrite=opts.overwrite)
+    depth.main(conf.depth, conf.model, ws.root, overwrite=opts.overwrite, executor=conf.executor)
 
 
 def _fuse(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
     from . import fusion
 
-    fusion.main(conf.fusion, ws.root, overwrite=opts.overwrite)
+    fusion.main(conf.fusion, ws.root, overwrite=opts.overwrite, executor=conf.executor)
 
 
 def _mesh(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:

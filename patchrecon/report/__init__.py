@@ -35,19 +35,22 @@ def report_path(ws: Path) -> Path:
 
 
 def main(ws: Path, out: Path | None = None, conf: ReportConfig | None = None,
-         metrics: Path | dict | None = None, gt_points: Path | None = None, units: str = "") -> Path:
+         metrics: Path | dict | None = None, gt_points: Path | None = None, units: str | None = None) -> Path:
     """Write the report of workspace ``ws`` to ``out`` (default ``ws/report.html``); returns its path.
 
     ``metrics``: evaluation results (demo's metrics.json, ``eval --json``, or the dict);
     ``gt_points``: the GT cloud, for dense precision / recall curves. Both are found by themselves
-    when ``ws`` is the ``recon/`` folder of a `demo`.
+    when ``ws`` is the ``recon/`` folder of a `demo`; ``units`` labels the tolerances (None: the
+    demo scene's, else none).
     """
     conf = conf or ReportConfig()
     _require_plotly()
     with timed() as info:
         contents = collect(ws, conf)
+        demo_metrics, demo_gt, demo_units = demo_ground_truth(contents.root)
         if metrics is None and gt_points is None:
-            metrics, gt_points = demo_ground_truth(contents.root)
+            metrics, gt_points = demo_metrics, demo_gt
+        units = demo_units if units is None else units
         fused = Workspace(contents.root).fused_ply
         gt = load_ground_truth(metrics, gt_points, fused, conf.curve_points, units)
         text = render(contents, gt, conf)

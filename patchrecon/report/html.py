@@ -81,10 +81,16 @@ def cards(contents: Contents) -> str:
     items = [("photos found", sfm.get("images", _count_photos(contents))),
              ("photos registered", sfm.get("registered", len(contents.views) or None)),
              ("SfM points", sfm.get("points")), ("SfM reprojection error (px)", sfm.get("mean_reproj_error")),
-             ("fused points", fuse.get("points")), ("mesh triangles", mesh["faces_total"] if mesh else None),
+             ("fused points", fuse.get("points", _fused_count(contents))),
+             ("mesh triangles", mesh["faces_total"] if mesh else None),
              ("run time (s)", s.get("run", {}).get("seconds")), ("peak memory (MiB)", _peak(s))]
     return '<div class="cards">' + "".join(
         f'<div class="card"><b>{esc(fmt(v, 3))}</b><span>{esc(k)}</span></div>' for k, v in items) + "</div>"
+
+
+def _fused_count(contents: Contents) -> int | None:
+    cloud = contents.cloud
+    return cloud["count"] if cloud is not None and cloud["label"] == "fused cloud" else None
 
 
 def _count_photos(contents: Contents) -> int | None:

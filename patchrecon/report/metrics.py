@@ -92,10 +92,20 @@ def _load_results(metrics: Path | dict | None) -> dict | None:
         raise PatchreconError(f"cannot read metrics {path}: {e}") from e
 
 
-def demo_ground_truth(ws_root: Path) -> tuple[Path | None, Path | None]:
-    """(metrics.json, gt_points.ply) of a `demo` folder when ``ws_root`` is its recon/ (else None)."""
+def demo_ground_truth(ws_root: Path) -> tuple[Path | None, Path | None, str]:
+    """(metrics.json, gt_points.ply, units) of a `demo` folder when ``ws_root`` is its recon/
+    (None, None, '' otherwise)."""
     root = Path(ws_root).resolve()
     if root.name != "recon":
-        return None, None
-    metrics, gt = root.parent / "metrics.json", root.parent / "scene" / "gt_points.ply"
-    return (metrics if metrics.is_file() else None), (gt if gt.is_file() else None)
+        return None, None, ""
+    metrics, scene = root.parent / "metrics.json", root.parent / "scene"
+    gt = scene / "gt_points.ply"
+    return (metrics if metrics.is_file() else None), (gt if gt.is_file() else None), scene_units(scene)
+
+
+def scene_units(folder: Path) -> str:
+    """The 'units' of a synthetic scene's scene.json meta ('' when unknown)."""
+    try:
+        return str(json.loads((Path(folder) / "scene.json").read_text())["meta"].get("units", ""))
+    except (OSError, ValueError, KeyError, TypeError, AttributeError):
+        return ""
