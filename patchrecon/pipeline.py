@@ -12,7 +12,7 @@ from pathlib import Path
 
 from .config import PipelineConfig, dump_yaml
 from .errors import PatchreconError
-from .log import console, logger, recorded_warnings
+from .log import console, logger
 from .utils import peak_rss_mb
 from .workspace import Workspace
 
@@ -31,8 +31,6 @@ class RunOptions:
     """Also build a Poisson mesh."""
     overwrite: bool = False
     """Redo every stage instead of resuming."""
-    report: bool = True
-    """Write WS/report.html at the end (patchrecon.report; skipped with a warning without plotly)."""
 
 
 STAGES = ("sfm", "views", "selfsupervise", "depth", "fuse", "mesh")
@@ -50,35 +48,18 @@ def run(images: Path, out: Path, conf: PipelineConfig | None = None,
     out.mkdir(parents=True, exist_ok=True)
     dump_yaml(conf, ws.config_yaml)
     t0 = time.perf_counter()
-    with recorded_warnings() as warnings:
-        for stage in stages_for(opts):
-            logger.info(f"── {stage}")
-            STAGE_RUNNERS[stage](conf, images, ws, opts)
-            dump_yaml(conf, ws.config_yaml)  # stages may record notes (e.g. a switched-off loss term)
+    for stage in stages_for(opts):
+        logger.info(f"── {stage}")
+        STAGE_RUNNERS[stage](conf, images, ws, opts)
+        dump_yaml(conf, ws.config_yaml)  # stages may record notes (e.g. a switched-off loss term)
     summary = ws.read_summary()
     summary["run"] = {"seconds": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
-                      "stages": list(stages_for(opts)), "warnings": warnings}
+                      "stages": list(stages_for(opts))}
     from .workspace import write_json_atomic
 
     write_json_atomic(ws.summary_json, summary)
     print_summary(ws)
-    if opts.report:
-        write_report(ws)
     return ws
-
-
-def write_report(ws: Workspace, **kwargs) -> Path | None:
-    """WS/report.html (patchrecon.report.main with ``kwargs``), its path printed; a failure is a
-    warning, never the end of a finished run."""
-    from . import report
-
-    try:
-        path = report.main(ws.root, **kwargs)
-    except Exception as e:  # the reconstruction is done: the report must not fail the run
-        logger.warning(f"report.html not written: {e}")
-        return None
-    console.print(f"report → {path}")
-    return path
 
 
 def stages_for(opts: RunOptions) -> list[str]:
@@ -112,13 +93,13 @@ def _selfsupervise(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunO
 def _depth(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
     from . import depth
 
-    depth.main(conf.depth, conf.model, ws.root, overwrite=opts.overwrite)
+    depth.main(conf.depth, conf.model, ws.root, overwrite=opts.overwrite, executor=conf.executor)
 
 
 def _fuse(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
     from . import fusion
 
-    fusion.main(conf.fusion, ws.root, overwrite=opts.overwrite)
+    fusion.main(conf.fusion, ws.root, overwrite=opts.overwrite, executor=conf.executor)
 
 
 def _mesh(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:

@@ -31,7 +31,9 @@ def main(argv: list[str] | None = None) -> int:
     except PatchreconError as e:
         if verbose:
             console.print_exception()
-        console.print(f"[bold red]error:[/] {e}", highlight=False, markup=True, soft_wrap=True)
+        from rich.markup import escape  # (a message may hold brackets: pip install 'x[extra]')
+
+        console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, markup=True, soft_wrap=True)
         return 1
     except KeyboardInterrupt:
         console.print("[bold red]interrupted[/]: rerun the same command to continue where it stopped")

@@ -31,6 +31,17 @@ PresetOpt = typer.Option("default", "--preset", help="Config preset: fast, defau
 ConfigOpt = typer.Option(None, "--config", help="A config.yaml to start from (e.g. an earlier run's).")
 SetOpt = typer.Option(None, "--set", help="Override a config field: --set fusion.conf_threshold=0.6")
 OverwriteOpt = typer.Option(False, "--overwrite", help="Redo finished outputs instead of skipping them.")
+ExecutorOpt = typer.Option(None, "--executor", help="Where the views run: local (default) or ray.")
+RayAddressOpt = typer.Option(
+    None, "--ray-address", help="Ray cluster: auto or HOST:PORT (default: $RAY_ADDRESS, else a private "
+    "instance on this machine).")
+
+
+def executor_options(name: str | None, address: str | None) -> dict:
+    """``--executor`` / ``--ray-address`` as ``apply_options`` keys (an address implies ray)."""
+    if address and not name:
+        name = "ray"
+    return {"executor.name": name, "executor.address": address}
 
 
 def build_config(preset_name: str = "default", config: Path | None = None,

@@ -6,7 +6,18 @@ from pathlib import Path
 
 import typer
 
-from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
+from .app import (
+    ConfigOpt,
+    ExecutorOpt,
+    OverwriteOpt,
+    PresetOpt,
+    RayAddressOpt,
+    SetOpt,
+    app,
+    apply_options,
+    build_config,
+    executor_options,
+)
 
 
 @app.command()
@@ -21,6 +32,8 @@ def depth(
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     overwrite: bool = OverwriteOpt,
+    executor: str = ExecutorOpt,
+    ray_address: str = RayAddressOpt,
 ) -> None:
     """Depth + confidence per view (PFM, previews, COLMAP .geometric.bin depth and normal maps)."""
     from ..depth import main as run_depth
@@ -29,7 +42,8 @@ def depth(
     conf = build_config(preset, config, set_, {
         "num_views": num_views, "max_image_size": max_image_size, "weights": weights, "bf16": bf16,
         "device": device}, section="depth")
-    out = run_depth(conf.depth, conf.model, workspace, overwrite=overwrite)
+    apply_options(conf, executor_options(executor, ray_address))
+    out = run_depth(conf.depth, conf.model, workspace, overwrite=overwrite, executor=conf.executor)
     info = Workspace(workspace).read_summary().get("depth", {})
     if info:
         typer.echo(f"{info.get('computed', 0)} depth maps computed, {len(info.get('skipped', []))} skipped, "

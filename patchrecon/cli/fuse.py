@@ -7,7 +7,18 @@ from pathlib import Path
 import typer
 
 from ..config import FusionConfig
-from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
+from .app import (
+    ConfigOpt,
+    ExecutorOpt,
+    OverwriteOpt,
+    PresetOpt,
+    RayAddressOpt,
+    SetOpt,
+    app,
+    apply_options,
+    build_config,
+    executor_options,
+)
 
 _D = FusionConfig()
 
@@ -30,6 +41,8 @@ def fuse(
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     overwrite: bool = OverwriteOpt,
+    executor: str = ExecutorOpt,
+    ray_address: str = RayAddressOpt,
 ) -> None:
     """Fuse the depth maps of WORKSPACE into WORKSPACE/fused.ply (points, normals, colours)."""
     from .. import fusion
@@ -40,6 +53,7 @@ def fuse(
         "min_consistent_views": min_consistent_views, "max_reproj_error": max_reproj_error,
         "max_depth_error": max_depth_error, "conf_threshold": conf_threshold, "num_sources": num_sources},
         section="fusion")
-    path = fusion.main(conf.fusion, workspace, overwrite=overwrite)
+    apply_options(conf, executor_options(executor, ray_address))
+    path = fusion.main(conf.fusion, workspace, overwrite=overwrite, executor=conf.executor)
     info = Workspace(workspace).read_summary().get("fuse", {})
     console.print(f"{info.get('points', '?')} points from {info.get('views_fused', '?')} views → {path}")

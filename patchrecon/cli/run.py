@@ -6,7 +6,18 @@ from pathlib import Path
 
 import typer
 
-from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
+from .app import (
+    ConfigOpt,
+    ExecutorOpt,
+    OverwriteOpt,
+    PresetOpt,
+    RayAddressOpt,
+    SetOpt,
+    app,
+    apply_options,
+    build_config,
+    executor_options,
+)
 
 
 @app.command()
@@ -29,6 +40,8 @@ def run(
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     overwrite: bool = OverwriteOpt,
+    executor: str = ExecutorOpt,
+    ray_address: str = RayAddressOpt,
 ) -> None:
     """Photos → sfm → views → selfsupervise → depth → fuse (→ mesh)."""
     from ..pipeline import RunOptions
@@ -39,5 +52,6 @@ def run(
         "fusion.min_consistent_views": min_consistent_views, "fusion.max_reproj_error": max_reproj_error,
         "fusion.max_depth_error": max_depth_error, "fusion.conf_threshold": conf_threshold,
         "selfsup.weights": weights, "depth.weights": None if adapt else weights})
+    apply_options(conf, executor_options(executor, ray_address))
     run_pipeline(images, out, conf, RunOptions(cameras=cameras, sparse=sparse, adapt=adapt, mesh=mesh,
                                                overwrite=overwrite))
