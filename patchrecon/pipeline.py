@@ -12,7 +12,7 @@ from pathlib import Path
 
 from .config import PipelineConfig, dump_yaml
 from .errors import PatchreconError
-from .log import console, logger
+from .log import console, logger, recorded_warnings
 from .utils import peak_rss_mb
 from .workspace import Workspace
 
@@ -31,6 +31,8 @@ class RunOptions:
     """Also build a Poisson mesh."""
     overwrite: bool = False
     """Redo every stage instead of resuming."""
+    report: bool = True
+    """Write WS/report.html at the end (patchrecon.report; skipped with a warning without plotly)."""
 
 
 STAGES = ("sfm", "views", "selfsupervise", "depth", "fuse", "mesh")
@@ -48,18 +50,35 @@ def run(images: Path, out: Path, conf: PipelineConfig | None = None,
     out.mkdir(parents=True, exist_ok=True)
     dump_yaml(conf, ws.config_yaml)
     t0 = time.perf_counter()
-    for stage in stages_for(opts):
-        logger.info(f"── {stage}")
-        STAGE_RUNNERS[stage](conf, images, ws, opts)
-        dump_yaml(conf, ws.config_yaml)  # stages may record notes (e.g. a switched-off loss term)
+    with recorded_warnings() as warnings:
+        for stage in stages_for(opts):
+            logger.info(f"── {stage}")
+            STAGE_RUNNERS[stage](conf, images, ws, opts)
+            dump_yaml(conf, ws.config_yaml)  # stages may record notes (e.g. a switched-off loss term)
     summary = ws.read_summary()
     summary["run"] = {"seconds": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
-                      "stages": list(stages_for(opts))}
+                      "stages": list(stages_for(opts)), "warnings": warnings}
     from .workspace import write_json_atomic
 
     write_json_atomic(ws.summary_json, summary)
     print_summary(ws)
+    if opts.report:
+        write_report(ws)
     return ws
+
+
+def write_report(ws: Workspace, **kwargs) -> Path | None:
+    """WS/report.html (patchrecon.report.main with ``kwargs``), its path printed; a failure is a
+    warning, never the end of a finished run."""
+    from . import report
+
+    try:
+        path = report.main(ws.root, **kwargs)
+    except Exception as e:  # the reconstruction is done: the report must not fail the run
+        logger.warning(f"report.html not written: {e}")
+        return None
+    console.print(f"report → {path}")
+    return path
 
 
 def stages_for(opts: RunOptions) -> list[str]:

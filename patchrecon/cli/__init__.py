@@ -27,7 +27,7 @@ def main(argv: list[str] | None = None) -> int:
     args = [a for a in args if a not in ("--verbose", "-v")]
     setup_logging(verbose)
     try:
-        app(args=args, prog_name="patchrecon", standalone_mode=False)
+        code = app(args=args, prog_name="patchrecon", standalone_mode=False)
     except PatchreconError as e:
         if verbose:
             console.print_exception()
@@ -35,9 +35,8 @@ def main(argv: list[str] | None = None) -> int:
 
         console.print(f"[bold red]error:[/] {escape(str(e))}", highlight=False, markup=True, soft_wrap=True)
         return 1
-    except KeyboardInterrupt:
-        console.print("[bold red]interrupted[/]: rerun the same command to continue where it stopped")
-        return 130
+    except KeyboardInterrupt as e:
+        return _interrupted(getattr(e, "where", ""))
     except Exception as e:  # click usage errors (typer vendors click: duck-typed) and failures
         kind = type(e).__name__
         if kind == "Exit":
@@ -53,7 +52,21 @@ def main(argv: list[str] | None = None) -> int:
             console.print(f"[bold red]error:[/] {type(e).__name__}: {e} (rerun with --verbose for details)",
                           highlight=False, soft_wrap=True)
         return 1
+    if code == 130:  # typer's exit code for a KeyboardInterrupt (it keeps the exception to itself)
+        from ..errors import Interrupted
+
+        return _interrupted(Interrupted.last)
     return 0
+
+
+def _interrupted(where: str) -> int:
+    """Ctrl-C: one line saying where it stopped; exit code 130 (128 + SIGINT)."""
+    from ..log import console
+
+    at = f" in {where}" if where else ""
+    console.print(f"[bold red]interrupted[/]{at}: rerun the same command to continue where it stopped",
+                  highlight=False, soft_wrap=True)
+    return 130
 
 
 if __name__ == "__main__":
