@@ -17,7 +17,7 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PatchreconError
-from ..workspace import atomic_path
+from ..workspace import atomic_path, disk_full_as_error
 
 CHUNK_BYTES = 64 << 20
 """Binary vertex data is read this many bytes at a time."""
@@ -63,8 +63,9 @@ class PlyWriter:
         self._body = None
 
     def __enter__(self) -> PlyWriter:
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        self._body = tempfile.TemporaryFile(dir=self.path.parent)
+        with disk_full_as_error(self.path):
+            self.path.parent.mkdir(parents=True, exist_ok=True)
+            self._body = tempfile.TemporaryFile(dir=self.path.parent)
         return self
 
     def append(self, xyz: np.ndarray, normals: np.ndarray | None = None,
@@ -84,7 +85,8 @@ class PlyWriter:
                 rec[n] = col[:, i]
         for n in self.extras:
             rec[n] = np.asarray(extras[n]).reshape(-1)
-        self._body.write(rec.tobytes())
+        with disk_full_as_error(self.path):  # the points wait in a temporary file beside the PLY
+            self._body.write(rec.tobytes())
         self.count += len(rec)
 
     def __exit__(self, exc_type, exc, tb) -> None:
