@@ -11,7 +11,7 @@ from dataclasses import dataclass
 from pathlib import Path
 
 from .config import PipelineConfig, dump_yaml
-from .errors import PatchreconError
+from .errors import Interrupted, PatchreconError
 from .log import console, logger, recorded_warnings
 from .utils import peak_rss_mb
 from .workspace import Workspace
@@ -40,7 +40,17 @@ STAGES = ("sfm", "views", "selfsupervise", "depth", "fuse", "mesh")
 
 def run(images: Path, out: Path, conf: PipelineConfig | None = None,
         opts: RunOptions | None = None) -> Workspace:
-    """Photos in ``images`` → reconstruction in ``out``. Returns the workspace."""
+    """Photos in ``images`` → reconstruction in ``out``. Returns the workspace.
+
+    One run at a time per folder (``Workspace.lock``); Ctrl-C raises ``Interrupted`` saying where
+    it stopped. A rerun continues from the finished stages and views."""
+    if not Path(images).is_dir():
+        raise PatchreconError(f"image folder {images} does not exist")
+    with Workspace(out).lock():
+        return _run(images, out, conf, opts)
+
+
+def _run(images: Path, out: Path, conf: PipelineConfig | None, opts: RunOptions | None) -> Workspace:
     conf = conf or PipelineConfig()
     opts = opts or RunOptions()
     images, out = Path(images), Path(out)
@@ -53,7 +63,7 @@ def run(images: Path, out: Path, conf: PipelineConfig | None = None,
     with recorded_warnings() as warnings:
         for stage in stages_for(opts):
             logger.info(f"── {stage}")
-            STAGE_RUNNERS[stage](conf, images, ws, opts)
+            run_stage(stage, conf, images, ws, opts)
             dump_yaml(conf, ws.config_yaml)  # stages may record notes (e.g. a switched-off loss term)
     summary = ws.read_summary()
     summary["run"] = {"seconds": round(time.perf_counter() - t0, 1), "peak_rss_mb": round(peak_rss_mb(), 1),
@@ -79,6 +89,47 @@ def write_report(ws: Workspace, **kwargs) -> Path | None:
         return None
     console.print(f"report → {path}")
     return path
+
+
+def run_stage(stage: str, conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
+    """One stage of `run`; Ctrl-C inside it becomes ``Interrupted`` naming the stage and its progress."""
+    try:
+        STAGE_RUNNERS[stage](conf, images, ws, opts)
+    except KeyboardInterrupt as e:
+        raise Interrupted(where_stopped(conf, ws, stage)) from e
+
+
+def where_stopped(conf: PipelineConfig, ws: Workspace, stage: str) -> str:
+    """'stage depth (2 of 5 views done, stopped at view 002.png)': what an interrupted stage had done."""
+    try:
+        detail = PROGRESS[stage](conf, ws) if stage in PROGRESS else ""
+    except Exception:  # noqa: BLE001 - a half-written workspace must not hide the interruption
+        detail = ""
+    return f"stage {stage} ({detail})" if detail else f"stage {stage}"
+
+
+def _depth_progress(conf: PipelineConfig, ws: Workspace) -> str:
+    from .depth import output_paths
+    from .scene import Scene
+
+    views = Scene.from_json(ws.scene_json).views
+    done = [all(p.exists() for p in output_paths(ws, v).values()) for v in views]
+    at = next((v.name for v, d in zip(views, done, strict=True) if not d), None)
+    return f"{sum(done)} of {len(views)} views done" + (f", stopped at view {at}" if at else "")
+
+
+def _selfsup_progress(conf: PipelineConfig, ws: Workspace) -> str:
+    from .models.registry import read_checkpoint
+    from .selfsup import PARTIAL
+
+    partial = ws.checkpoints / PARTIAL
+    if not partial.exists():
+        return f"no progress checkpoint yet of {conf.selfsup.steps} steps"
+    return f"step {int(read_checkpoint(partial)['step'])} of {conf.selfsup.steps} kept in {partial}"
+
+
+PROGRESS = {"depth": _depth_progress, "selfsupervise": _selfsup_progress}
+"""Per stage: what an interrupted stage had done, read from the workspace."""
 
 
 def stages_for(opts: RunOptions) -> list[str]:
