@@ -4,10 +4,12 @@ the CLI, the `run` hook, a real headless Chromium with the network off, and the 
 
 from __future__ import annotations
 
+import importlib.util
 import json
 import re
 import shutil
 import sys
+import time
 
 import numpy as np
 import pytest
@@ -216,3 +218,72 @@ def test_report_renders_in_headless_chromium_offline(full_report, tmp_path):
     drawn = np.abs(scene - background).sum(-1) > 30
     red = (scene[..., 2] > 200) & (scene[..., 1] < 140) & (scene[..., 0] < 140)  # the frusta
     assert drawn.mean() > 0.02 and red.sum() > 200  # measured: 0.12 drawn, 1761 frustum pixels
+
+
+# -- the live viewer ------------------------------------------------------------------------------
+
+def _viser_messages(port: int, seconds: float = 3.0) -> set[tuple[str, str]]:
+    """(message type, scene node name) of what the viser server sends a new client (its wire
+    format: 8-byte raw size, 8-byte compressed size, zstd msgpack {messages: [...]}, buffers)."""
+    import msgspec
+    import viser
+    import zstandard
+    from websockets.sync.client import connect
+
+    seen, t0 = set(), time.monotonic()
+    with connect(f"ws://127.0.0.1:{port}", subprotocols=[f"viser-v{viser.__version__}"], max_size=None) as ws:
+        while time.monotonic() - t0 < seconds:
+            try:
+                raw = ws.recv(timeout=0.5)
+            except TimeoutError:
+                continue
+            n, c = int.from_bytes(raw[:8], "little"), int.from_bytes(raw[8:16], "little")
+            inner = zstandard.ZstdDecompressor().decompress(raw[16:16 + c], max_output_size=n)
+            seen |= {(m.get("type"), m.get("name")) for m in msgspec.msgpack.decode(inner)["messages"]}
+    return seen
+
+
+@pytest.mark.skipif(importlib.util.find_spec("viser") is None,
+                    reason="viser not installed (pip install 'patchrecon[viewer]')")
+def test_viewer_serves_the_page_and_registers_the_scene(full_report):
+    import urllib.request
+
+    from patchrecon.report.viewer import ViewerConfig, serve
+
+    ws, _, _ = full_report
+    viewer = serve(ws.root, ViewerConfig(port=0, max_points=5000))
+    try:
+        port = viewer.server.get_port()
+        with urllib.request.urlopen(f"http://127.0.0.1:{port}/", timeout=20) as r:
+            page = r.read().decode()
+        assert r.status == 200 and "<script" in page and "viser" in page.lower()
+        seen = _viser_messages(port)
+        stems = [f"{i:03d}" for i in range(NUM_VIEWS)]
+        assert {("CameraFrustumMessage", f"/cameras/{s}") for s in stems} <= seen
+        assert {("PointCloudMessage", "/cloud"), ("PointCloudMessage", "/depth/000")} <= seen
+        viewer.slider.value = 3  # the slider builds view 003's depth cloud and hides view 000's
+        assert viewer.handles["/depth/003"].visible and not viewer.handles["/depth/000"].visible
+        assert ("PointCloudMessage", "/depth/003") in _viser_messages(port, 2.0)
+    finally:
+        viewer.stop()
+
+
+def test_viewer_without_viser_is_one_line_with_the_install_command(tmp_path, monkeypatch, capsys):
+    monkeypatch.setitem(sys.modules, "viser", None)
+    assert cli_main(["view", str(tmp_path)]) == 1
+    err = capsys.readouterr().err.strip()
+    assert len(err.splitlines()) == 1 and "pip install 'patchrecon[viewer]'" in err
+
+
+def test_depth_points_back_project_onto_the_gt_cloud(synthetic):
+    from scipy.spatial import cKDTree
+
+    from patchrecon.report.viewer import depth_points
+
+    scene = Scene.from_json(synthetic / "scene.json")
+    v = scene.views[1]
+    view = ViewEntry(v.name, v.stem, v.width, v.height, v.K, v.cam_from_world)
+    pts, rgb = depth_points(view, read_pfm(synthetic / "gt_depth" / f"{v.stem}.pfm"), None, 80)
+    dist, _ = cKDTree(read_ply(synthetic / "gt_points.ply")["xyz"]).query(pts)
+    assert len(pts) > 0.5 * 80 * 60 and rgb.shape == pts.shape
+    assert np.median(dist) < 0.01 * v.depth_max  # on the surface (GT spacing 1 unit)
