@@ -1,0 +1,153 @@
+"""`run` killed (SIGKILL, SIGINT) inside its stages, then rerun: nothing lost, the same cloud.
+
+A tiny synthetic scene (5 views of 128x96, known cameras) and a tiny network from a fixed seed,
+so a whole `run` takes seconds. The uninterrupted run is the reference; a second one must give
+bit-identical depth maps and cloud (determinism); one workspace is killed in every stage in turn
+(each time by a fresh `run` resuming the last) and its final fused.ply must equal the reference's.
+"""
+
+from __future__ import annotations
+
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from patchrecon.cli import main
+from patchrecon.io.pfm import read_pfm
+from patchrecon.io.ply import read_ply
+
+TINY = ["--weights", "none", "--mesh", "--min-consistent-views", "2", "--conf-threshold", "0"] + [
+    a for s in ("model.feature_channels=[8,4,4]", "model.num_depths=[8,8,4]", "model.reg_channels=4",
+                "selfsup.steps=4", "selfsup.checkpoint_every=1", "selfsup.height=64", "selfsup.width=96",
+                "selfsup.max_image_size=128", "selfsup.eval_views=1", "train.num_sources=2",
+                "loss.w_feature=0.0", "sfm.num_threads=1", "mesh.depth=5", "mesh.min_points=10", "depth.num_views=3")
+    for a in ("--set", s)]
+"""A run of seconds: a tiny cascade from random init (seeded), 4 adaptation steps, no VGG term."""
+
+ENV = {**os.environ, "OMP_NUM_THREADS": "1", "PYTHONUNBUFFERED": "1"}
+TIMEOUT = 180
+
+
+@pytest.fixture(scope="module")
+def scene(tmp_path_factory) -> Path:
+    from patchrecon.synthetic import generate
+
+    return generate("rich", tmp_path_factory.mktemp("kill") / "syn", seed=5, num_views=5, width=128,
+                    height=96)
+
+
+def _cmd(scene: Path, out: Path) -> list[str]:
+    return [sys.executable, "-m", "patchrecon", "run", str(scene / "images"), str(out),
+            "--cameras", str(scene / "gt_colmap"), *TINY]
+
+
+def _run(scene: Path, out: Path) -> None:
+    r = subprocess.run(_cmd(scene, out), env=ENV, capture_output=True, text=True, timeout=TIMEOUT)
+    assert r.returncode == 0, r.stderr[-3000:]
+
+
+@pytest.fixture(scope="module")
+def reference(scene, tmp_path_factory) -> Path:
+    out = tmp_path_factory.mktemp("kill") / "reference"
+    _run(scene, out)
+    return out
+
+
+def _interrupt(scene: Path, out: Path, trigger, sig: int, during=None) -> tuple[int, str, str]:
+    """Start `run`, send ``sig`` once ``trigger()`` holds (``during(pid)`` first) → (exit code,
+    the stage it was in, stderr)."""
+    p = subprocess.Popen(_cmd(scene, out), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                         text=True)
+    try:
+        while p.poll() is None and not trigger():
+            time.sleep(0.002)
+        if p.poll() is None:
+            if during is not None:
+                during(p.pid)
+            p.send_signal(sig)
+        _, err = p.communicate(timeout=TIMEOUT)
+    finally:
+        if p.poll() is None:
+            p.kill()
+            p.wait()
+    stages = re.findall(r"── (\w+)", err)
+    return p.returncode, stages[-1] if stages else "start", err
+
+
+def _exists(path: Path):
+    return lambda: path.exists()
+
+
+def _count(folder: Path, pattern: str, n: int):
+    return lambda: len(list(folder.glob(pattern))) >= n
+
+
+def _sorted_points(ply: Path) -> np.ndarray:
+    c = read_ply(ply)
+    rows = np.concatenate([c["xyz"], c["normals"], c["colors"], c["views"][:, None]], 1)
+    return rows[np.lexsort(rows[:, ::-1].T)]
+
+
+def _second_run_refused(scene: Path, out: Path):
+    """While ``pid`` runs in ``out``, a second `run` there stops at once with one line."""
+    def check(pid: int) -> None:
+        assert (out / ".lock").read_text().strip() == str(pid)
+        assert main(_cmd(scene, out)[3:]) == 1
+
+    return check
+
+
+def test_two_seeded_runs_give_identical_depth_maps_and_clouds(scene, reference, tmp_path) -> None:
+    """Determinism on the CPU: same seed, same inputs → bit-identical depth maps, confidences and
+    cloud (the Poisson mesh is not compared: Open3D's octree is built by several threads)."""
+    out = tmp_path / "again"
+    _run(scene, out)
+    stems = sorted(p.name for p in (reference / "depth").glob("*.pfm"))
+    assert len(stems) == 10
+    for name in stems:
+        np.testing.assert_array_equal(read_pfm(out / "depth" / name), read_pfm(reference / "depth" / name))
+    assert (out / "fused.ply").read_bytes() == (reference / "fused.ply").read_bytes()
+    assert len(read_ply(reference / "fused.ply")["xyz"]) > 200
+
+
+def test_kill_9_in_every_stage_then_rerun_gives_the_uninterrupted_cloud(scene, reference, tmp_path,
+                                                                       capsys) -> None:
+    out = tmp_path / "killed"
+    points = [  # (trigger, signal): one fresh `run` per line, each resuming the previous one
+        (_exists(out / ".sfm"), signal.SIGKILL),
+        (_exists(out / "checkpoints" / "adapting.pt"), signal.SIGKILL),
+        (_count(out / "depth", "*.depth.pfm", 1), signal.SIGKILL),
+        (_count(out / "depth", "*.depth.pfm", 3), signal.SIGINT),
+        (_count(out / "stereo" / "normal_maps", "*.bin", 5), signal.SIGKILL),
+        (_exists(out / "fused.ply"), signal.SIGKILL),
+    ]
+    killed = []
+    for i, (trigger, sig) in enumerate(points):
+        during = _second_run_refused(scene, out) if i == 1 else None
+        code, stage, err = _interrupt(scene, out, trigger, sig, during)
+        killed.append(stage)
+        if sig == signal.SIGINT:
+            assert code == 130, err[-2000:]
+            last = err.strip().splitlines()[-1]
+            assert re.fullmatch(r"interrupted in stage depth \(\d of 5 views done, stopped at view \d+\.png\): "
+                                r"rerun the same command to continue where it stopped", last), last
+        else:
+            assert code == -signal.SIGKILL, (stage, err[-2000:])
+        assert (out / ".lock").exists() == (sig == signal.SIGKILL)  # SIGINT releases it
+        assert not [p for p in out.rglob("*") if ".tmp" in p.name and p.suffix in (".pfm", ".bin", ".ply")]
+    assert {"selfsupervise", "depth", "fuse"} <= set(killed), killed
+    assert len(set(killed)) >= 4, killed
+    _run(scene, out)
+    np.testing.assert_allclose(_sorted_points(out / "fused.ply"), _sorted_points(reference / "fused.ply"),
+                               rtol=0, atol=1e-5)
+    assert (out / "mesh.ply").exists() and not (out / ".lock").exists()
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.fullmatch(r"error: \S+ is in use by another patchrecon run \(pid \d+, lock "
+                                          r"file \S+\.lock\): wait for it to finish or stop it", err[0]), err
