@@ -42,7 +42,7 @@ def synthetic(tmp_path_factory):
 def make_workspace(src, root, parts=("images", "scene", "depth", "fused", "loss", "summary")):
     """A workspace holding ``parts`` of: images, sparse (GT COLMAP model), scene (scene.json with
     every other view as a source), depth (GT depth + a confidence ramp), fused (GT points),
-    loss (a 6-step selfsup log), summary."""
+    mesh (a box), loss (a 6-step selfsup log), summary."""
     ws = Workspace(root)
     root.mkdir(parents=True, exist_ok=True)
     scene = Scene.from_json(src / "scene.json")
@@ -68,6 +68,11 @@ def make_workspace(src, root, parts=("images", "scene", "depth", "fused", "loss"
         rows = ["step,epoch,lr,seconds,photo,smooth,stage0/photo,total"]
         rows += [f"{s},0,0.001,{s},{0.5 - 0.05 * s},0.1,0.4,{0.6 - 0.05 * s}" for s in range(6)]
         (ws.logs / "selfsup_log.csv").write_text("\n".join(rows) + "\n")
+    if "mesh" in parts:
+        import open3d as o3d
+
+        box = o3d.geometry.TriangleMesh.create_box(50.0, 40.0, 30.0)  # 12 triangles
+        assert o3d.io.write_triangle_mesh(str(ws.mesh_ply), box)
     if "summary" in parts:
         ws.update_summary("sfm", {"images": NUM_VIEWS, "registered": NUM_VIEWS - 1, "points": 321,
                                   "mean_reproj_error": 0.61, "seconds": 1.5, "peak_rss_mb": 400.0})
@@ -148,6 +153,15 @@ def test_workspace_without_cloud_gets_maps_but_no_kept_column(synthetic, tmp_pat
     assert "fused cloud (fused.ply): run `patchrecon fuse WS`" in text
     assert text.count('<img src="data:image/') == 3 * NUM_VIEWS and text.count("no fusion") == NUM_VIEWS
     assert 'id="scene3d"' in text  # the cameras alone
+
+
+def test_mesh_is_drawn_and_decimated(synthetic, tmp_path):
+    ws = make_workspace(synthetic, tmp_path / "ws", parts=("scene", "mesh"))
+    c = collect(ws.root, ReportConfig(max_faces=6))
+    assert c.mesh["faces_total"] == 12 and len(c.mesh["faces"]) <= 6
+    text = write_report(ws.root).read_text()
+    assert "mesh (12 of 12 triangles)" in text and '"type":"mesh3d"' in text
+    assert "mesh (mesh.ply)" not in text  # not listed as missing
 
 
 def test_empty_workspace_still_gets_a_report(tmp_path):
@@ -266,6 +280,31 @@ def test_viewer_serves_the_page_and_registers_the_scene(full_report):
         assert ("PointCloudMessage", "/depth/003") in _viser_messages(port, 2.0)
     finally:
         viewer.stop()
+
+
+@pytest.mark.skipif(importlib.util.find_spec("viser") is None,
+                    reason="viser not installed (pip install 'patchrecon[viewer]')")
+def test_view_prints_the_url_and_ctrl_c_stops_it(full_report, monkeypatch, capsys):
+    from patchrecon.report import viewer
+
+    ws, _, _ = full_report
+    stopped = []
+    real_serve = viewer.serve
+
+    def serve(*a, **kw):
+        v = real_serve(*a, **kw)
+        monkeypatch.setattr(v, "stop", lambda f=v.stop: (stopped.append(True), f()))
+        return v
+
+    def ctrl_c():
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(viewer, "serve", serve)
+    monkeypatch.setattr(viewer, "wait_forever", ctrl_c)
+    assert cli_main(["view", str(ws.root), "--port", "0"]) == 0
+    err = " ".join(capsys.readouterr().err.split())
+    assert re.search(r"at http://127\.0\.0\.1:\d+ \(Ctrl-C stops it\)", err) and "viewer stopped" in err
+    assert stopped == [True]
 
 
 def test_viewer_without_viser_is_one_line_with_the_install_command(tmp_path, monkeypatch, capsys):

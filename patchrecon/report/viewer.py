@@ -195,6 +195,12 @@ def serve(ws: Path, conf: ViewerConfig | None = None) -> Viewer:
     return Viewer(contents, conf)
 
 
+def wait_forever() -> None:
+    """Block the main thread (the server runs in its own) until Ctrl-C."""
+    while True:
+        time.sleep(1.0)
+
+
 def main(ws: Path, conf: ViewerConfig | None = None) -> None:
     """Serve ``ws`` until Ctrl-C."""
     from ..log import console
@@ -202,8 +208,7 @@ def main(ws: Path, conf: ViewerConfig | None = None) -> None:
     viewer = serve(ws, conf)
     console.print(f"viewer of {Path(ws)} at [bold]{viewer.url}[/] (Ctrl-C stops it)")
     try:
-        while True:
-            time.sleep(1.0)
+        wait_forever()
     except KeyboardInterrupt:
         console.print("viewer stopped")
     finally:
