@@ -157,7 +157,7 @@ def _views(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) 
 def _selfsupervise(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
     from . import selfsup
 
-    selfsup.main(conf, ws.root, overwrite=opts.overwrite)
+    selfsup.main(conf, ws.root, overwrite=opts.overwrite, executor=conf.executor)
 
 
 def _depth(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:

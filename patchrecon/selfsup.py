@@ -14,18 +14,29 @@ The loss before and after is the mean unsupervised loss (no pseudo-label term) o
 fixed views (evenly spread, centred crops), network in eval mode. An interrupted run continues from
 ``checkpoints/adapting.pt`` (written every ``checkpoint_every`` steps and at the end of each round)
 with the time already spent counted against the budget; a finished labelling pass is reused.
+
+Data-parallel (``executor`` other than local, e.g. ``--executor ray``: Ray Train, gloo, CPU
+workers): every worker runs the same adaptation from the same weights on its own sample order
+(seed + rank), the gradients are averaged over the workers before each Adam step (the effective
+batch is the workers' count), so the weights stay identical everywhere; rank 0 writes the
+checkpoints and ``logs/selfsup_log.csv``, rank r > 0 ``logs/selfsup_log.rank<r>.csv``. The stop on
+time is agreed by all ranks. Pseudo-label rounds run only locally.
 """
 
 from __future__ import annotations
 
 import shutil
+from dataclasses import dataclass
+from functools import partial as bind
 from pathlib import Path
 
 import numpy as np
 import torch
 
-from .config import PipelineConfig, dump_yaml
+from .config import ExecutorConfig, ModelConfig, PipelineConfig, dump_yaml, from_dict, to_dict
 from .data import MVSDataset, read_workspace
+from .errors import PatchreconError
+from .executor import SOLO, Executor, Group, open_executor
 from .log import logger
 from .runtime import load_weights
 from .train import (
@@ -95,8 +106,10 @@ def _partial(path: Path, source: str) -> dict | None:
     return ckpt
 
 
-def main(conf: PipelineConfig, ws: Path, overwrite: bool = False) -> Path:
-    """Adapt on the workspace's views; returns ``WS/checkpoints/adapted.pt``."""
+def main(conf: PipelineConfig, ws: Path, overwrite: bool = False,
+         executor: ExecutorConfig | Executor | None = None) -> Path:
+    """Adapt on the workspace's views; returns ``WS/checkpoints/adapted.pt``. ``executor``: local
+    (default) or data-parallel on its workers (see the module docstring)."""
     from .pseudo import pseudo_root
 
     ws = Workspace(ws)
@@ -107,21 +120,70 @@ def main(conf: PipelineConfig, ws: Path, overwrite: bool = False) -> Path:
     if overwrite:
         partial.unlink(missing_ok=True)
         shutil.rmtree(pseudo_root(ws), ignore_errors=True)
-    with timed() as info:
-        result = _adapt(conf, ws, target, partial)
+    with timed() as info, open_executor(executor) as ex:
+        result = _adapt(conf, ws, target, partial) if ex.name == "local" else _adapt_parallel(conf, ws, ex)
     ws.update_summary("selfsupervise", {**info, **result})
     dump_yaml(conf, ws.config_yaml)
     return target
 
 
+def _adapt_parallel(conf: PipelineConfig, ws: Workspace, ex: Executor) -> dict:
+    """The adaptation on the executor's data-parallel workers; the driver's config takes rank 0's
+    model section and notes (as a local run would change them)."""
+    if conf.selfsup.pseudo_rounds > 0:
+        raise PatchreconError("selfsupervise on several workers runs without pseudo-label rounds: use "
+                              "--executor local, or --set selfsup.pseudo_rounds=0")
+    out = ex.data_parallel(_adapt_rank, (conf, ws))
+    conf.model = from_dict(ModelConfig, out["model"])
+    conf.notes += [n for n in out["notes"] if n not in conf.notes]
+    return {**out["summary"], "workers": out["workers"], "executor": ex.name}
+
+
+def _adapt_rank(arg: tuple[PipelineConfig, Workspace], group: Group) -> dict:
+    """One worker of a data-parallel adaptation (``Executor.data_parallel``)."""
+    conf, ws = arg
+    summary = _adapt(conf, ws, ws.checkpoints / ADAPTED, ws.checkpoints / PARTIAL, group)
+    return {"summary": summary, "model": to_dict(conf.model), "notes": conf.notes, "workers": group.size}
+
+
+@dataclass
+class _GroupBudget(Budget):
+    """A budget all ranks agree on: exhausted everywhere as soon as on one rank."""
+
+    group: Group = SOLO
+
+    def exhausted(self) -> bool:
+        return self.group.any(super().exhausted())
+
+
+def _group_step(t: Trainer, group: Group, batch: dict) -> dict[str, float]:
+    """``Trainer.step`` in a data-parallel group: gradients averaged over the ranks before Adam; a
+    loss that is not finite on one rank skips the step on all."""
+    t.model.train()
+    loss, terms = t.loss(batch)
+    t.optimizer.zero_grad(set_to_none=True)
+    if group.any(not bool(torch.isfinite(loss))):
+        t.skipped += 1
+        logger.warning(f"step {batch.get('step')}: loss is not finite on some worker, no update")
+    else:
+        loss.backward()
+        group.average_gradients(t.model.parameters())
+        t.optimizer.step()
+    group.average_buffers(t.model)
+    t.scheduler.step()
+    return {k: float(v) for k, v in terms.items()}
+
+
 class _Adaptation:
     """The state of one adaptation: trainer, data, budget, log, progress checkpoints."""
 
-    def __init__(self, conf: PipelineConfig, ws: Workspace, partial: Path) -> None:
+    def __init__(self, conf: PipelineConfig, ws: Workspace, partial: Path, group: Group = SOLO) -> None:
         sc, tc = conf.selfsup, conf.train
-        self.conf, self.ws, self.partial = conf, ws, partial
+        self.conf, self.ws, self.partial, self.group = conf, ws, partial, group
         self.scene = read_workspace(ws.root)
         self.t, self.source = _trainer(conf, ws)
+        if group.size > 1:
+            self.t.step = bind(_group_step, self.t, group)
         self.args = (tc.num_sources, sc.height, sc.width, sc.max_image_size, tc.seed)
         self.evalset = MVSDataset([self.scene], *self.args, random=False)
         self.items = eval_items(len(self.evalset), sc.eval_views)
@@ -131,15 +193,17 @@ class _Adaptation:
             restore_state(ckpt, self.t)
             self.start, spent = int(ckpt["step"]), float(ckpt["elapsed_s"])
             logger.info(f"continuing the adaptation at step {self.start} ({spent / 60:.1f} min spent)")
-        self.budget = Budget(sc.max_minutes, spent_s=spent)
+        self.budget = _GroupBudget(sc.max_minutes, spent_s=spent, group=group)
         resumed = ckpt is not None
         self.before = float(ckpt["loss_before"]) if resumed else self.t.evaluate(self.evalset, self.items)
         ws.logs.mkdir(parents=True, exist_ok=True)
-        self.log = CsvLog(ws.logs / "selfsup_log.csv", keep_below=self.start if ckpt is not None else None)
+        name = "selfsup_log.csv" if group.rank == 0 else f"selfsup_log.rank{group.rank}.csv"
+        self.log = CsvLog(ws.logs / name, keep_below=self.start if ckpt is not None else None)
         self.extra = {"start_weights": self.source, "loss_before": self.before}
 
     def checkpoint(self, step: int) -> None:
-        save_state(self.partial, self.t, self.conf, step, self.budget.elapsed(), **self.extra)
+        if self.group.rank == 0:
+            save_state(self.partial, self.t, self.conf, step, self.budget.elapsed(), **self.extra)
 
     def labels(self, r: int, start: int) -> tuple[dict | None, dict]:
         """Round ``r``'s pseudo-labels as the dataset wants them (None without self-training)."""
@@ -166,23 +230,24 @@ class _Adaptation:
             rounds += [summary] if summary else []
             dataset = MVSDataset([self.scene], *self.args, pseudo=pseudo)
             label = f"adapt {r}/{sc.pseudo_rounds}" if sc.pseudo_rounds > 0 else "adapt"
-            batches = StepBatches(dataset, 1, self.conf.train.seed)
+            batches = StepBatches(dataset, 1, self.conf.train.seed + self.group.rank)
             step, terms = run_steps(self.t, batches, step, b, self.budget, self.log, self.checkpoint, label,
                                     sc.checkpoint_every)
         return step, terms, rounds
 
 
-def _adapt(conf: PipelineConfig, ws: Workspace, target: Path, partial: Path) -> dict:
+def _adapt(conf: PipelineConfig, ws: Workspace, target: Path, partial: Path, group: Group = SOLO) -> dict:
     """The adaptation itself (see the module docstring); returns the summary entry."""
     sc = conf.selfsup
-    a = _Adaptation(conf, ws, partial)
+    a = _Adaptation(conf, ws, partial, group)
     logger.info(f"self-supervising on {len(a.evalset)} views from {a.source}: ≤ {sc.steps} steps, "
                 f"≤ {sc.max_minutes:g} min, {sc.width}x{sc.height} crops, {sc.pseudo_rounds} pseudo-label "
                 f"rounds; loss before {a.before:.4f}")
     step, terms, rounds = a.run()
     after = a.t.evaluate(a.evalset, a.items)
-    save_state(target, a.t, conf, step, a.budget.elapsed(), loss_after=after, **a.extra)
-    partial.unlink(missing_ok=True)
+    if group.rank == 0:
+        save_state(target, a.t, conf, step, a.budget.elapsed(), loss_after=after, **a.extra)
+        partial.unlink(missing_ok=True)
     logger.info(f"adapted {step} steps ({format_terms(terms)}): loss {a.before:.4f} → {after:.4f} → {target}")
     out = {"steps": step, "loss_before": round(a.before, 5), "loss_after": round(after, 5),
            "weights": a.source, "views": len(a.scene), "checkpoint": str(target)}

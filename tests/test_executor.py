@@ -240,3 +240,36 @@ def test_a_killed_worker_loses_only_its_view_and_a_rerun_finishes(scene_ws, ray_
     after = {p.name.split(".")[0]: p.stat().st_mtime_ns for p in (ws / "depth").glob("*.depth.pfm")}
     assert len(after) == 6 and all(after[n] == t for n, t in before.items())
     assert read_summary(ws)["depth"]["computed"] == 1
+
+
+def _totals(path: Path) -> list[float]:
+    import csv
+
+    with open(path, newline="") as f:
+        return [float(r["total"]) for r in csv.DictReader(f)]
+
+
+@needs_ray
+@pytest.mark.slow
+def test_selfsupervise_on_ray_train_is_data_parallel_with_the_same_curve(ray_cluster, tmp_path):
+    """Two Ray Train workers (gloo, CPU) vs one process: the same start (step 0 equal), both curves
+    fall (mean of the last 8 of 16 steps below the first 8; measured local 0.289 → 0.260, Ray rank 0
+    0.271 → 0.242, rank 1 0.274 → 0.242), rank 0 writes the checkpoint."""
+    from patchrecon import selfsup
+    from tests.test_data import make_plane_scene
+    from tests.test_selfsup import _adapt_conf, _start, _weights_changed
+
+    address, _ = ray_cluster
+    start = _start(tmp_path / "start.pt")
+    local = make_plane_scene(tmp_path / "local", n_views=4, sources=True)
+    remote = make_plane_scene(tmp_path / "ray", n_views=4, sources=True)
+    selfsup.main(_adapt_conf(16, start), local)
+    path = selfsup.main(_adapt_conf(16, start), remote, executor=_ray(address, num_workers=2))
+    info = read_summary(remote)["selfsupervise"]
+    assert info["steps"] == 16 and info["workers"] == 2 and info["executor"] == "ray"
+    assert _weights_changed(path, start) > 1e-3
+    one = _totals(local / "logs/selfsup_log.csv")
+    ranks = [_totals(remote / "logs/selfsup_log.csv"), _totals(remote / "logs/selfsup_log.rank1.csv")]
+    assert ranks[0][0] == pytest.approx(one[0], rel=1e-6)  # same weights, same first sample
+    for curve in [one, *ranks]:
+        assert len(curve) == 16 and np.mean(curve[8:]) < np.mean(curve[:8]), curve

@@ -6,7 +6,18 @@ from pathlib import Path
 
 import typer
 
-from .app import ConfigOpt, OverwriteOpt, PresetOpt, SetOpt, app, build_config
+from .app import (
+    ConfigOpt,
+    ExecutorOpt,
+    OverwriteOpt,
+    PresetOpt,
+    RayAddressOpt,
+    SetOpt,
+    app,
+    apply_options,
+    build_config,
+    executor_options,
+)
 
 DeviceOpt = typer.Option(None, "--device", help="cpu or cuda.")
 Bf16Opt = typer.Option(None, "--bf16/--no-bf16", help="bf16 autocast (where the hardware supports it).")
@@ -80,8 +91,11 @@ def selfsupervise(
     config: Path = ConfigOpt,
     set_: list[str] = SetOpt,
     overwrite: bool = OverwriteOpt,
+    executor: str = ExecutorOpt,
+    ray_address: str = RayAddressOpt,
 ) -> None:
-    """Adapt the network on the scene's own views → WORKSPACE/checkpoints/adapted.pt."""
+    """Adapt the network on the scene's own views → WORKSPACE/checkpoints/adapted.pt
+    (--executor ray: data-parallel on Ray Train's CPU workers)."""
     from ..selfsup import main as run_selfsup
     from ..workspace import Workspace
 
@@ -91,7 +105,8 @@ def selfsupervise(
         "selfsup.max_image_size": max_image_size, "selfsup.pseudo_rounds": pseudo_rounds,
         "train.num_sources": sources, "train.device": device,
         "train.bf16": bf16, "train.seed": seed, "train.num_threads": threads})
-    path = run_selfsup(conf, workspace, overwrite=overwrite)
+    apply_options(conf, executor_options(executor, ray_address))
+    path = run_selfsup(conf, workspace, overwrite=overwrite, executor=conf.executor)
     info = Workspace(workspace).read_summary().get("selfsupervise", {})
     if "loss_before" in info:
         typer.echo(f"loss {info['loss_before']:.4f} → {info['loss_after']:.4f} after {info['steps']} steps")

@@ -14,6 +14,11 @@ executor passes the object itself, Ray puts it into the object store once and ea
 deserialises it once. An exception raised by ``fn`` propagates to the stage as it is; a worker
 that dies gives an ``Outcome`` with ``lost`` set and the other items go on.
 
+Data-parallel training (``selfsupervise``): ``ex.data_parallel(fn, arg)`` runs ``fn(arg, group)`` in
+every process of a group (local: this one alone; Ray: a Ray Train ``TorchTrainer`` of CPU workers
+with a gloo process group) and returns rank 0's result; ``Group`` averages gradients and agrees on
+when to stop.
+
 Registry ``EXECUTORS`` (``ExecutorConfig.name``): ``local`` (this process, in order: today's
 behaviour, the default) and ``ray`` (``executor/ray_executor.py``, Ray imported only there).
 Stages never import Ray.
@@ -40,6 +45,58 @@ class Outcome:
     """Empty when the item ran; else the reason (e.g. 'worker died') and ``result`` is None."""
 
 
+@dataclass(frozen=True)
+class Group:
+    """The processes of one data-parallel job (torch.distributed set up when ``size`` > 1)."""
+
+    rank: int = 0
+    size: int = 1
+
+    def average_gradients(self, params: Iterable[Any]) -> None:
+        """Replace every parameter's gradient by its mean over the group (missing ones count as 0):
+        one all-reduce of the flattened gradients."""
+        if self.size <= 1:
+            return
+        import torch
+        import torch.distributed as dist
+
+        params = [p for p in params if p.requires_grad]
+        grads = [p.grad if p.grad is not None else torch.zeros_like(p) for p in params]
+        flat = torch.cat([g.reshape(-1) for g in grads])
+        dist.all_reduce(flat)
+        flat /= self.size
+        offset = 0
+        for p, g in zip(params, grads, strict=True):
+            p.grad = flat[offset:offset + g.numel()].view_as(g).clone()
+            offset += g.numel()
+
+    def average_buffers(self, module: Any) -> None:
+        """Replace the floating-point buffers (batch-norm statistics) by their mean over the group."""
+        if self.size <= 1:
+            return
+        import torch.distributed as dist
+
+        for b in module.buffers():
+            if b.is_floating_point():
+                dist.all_reduce(b)
+                b /= self.size
+
+    def any(self, flag: bool) -> bool:
+        """True on every rank when ``flag`` is True on some rank (every rank must call it)."""
+        if self.size <= 1:
+            return flag
+        import torch
+        import torch.distributed as dist
+
+        t = torch.tensor([1.0 if flag else 0.0])
+        dist.all_reduce(t, op=dist.ReduceOp.MAX)
+        return bool(t.item() > 0)
+
+
+SOLO = Group()
+"""A group of one: this process alone."""
+
+
 class Executor(Protocol):
     """Runs ``fn(shared, item)`` for every item; yields an Outcome per item."""
 
@@ -53,6 +110,10 @@ class Executor(Protocol):
 
     def workers(self) -> int:
         """How many items run at once."""
+        ...
+
+    def data_parallel(self, fn: Callable[[Any, Group], Any], arg: Any, workers: int = 0) -> Any:
+        """``fn(arg, group)`` in each of ``workers`` processes (0: the executor's count); rank 0's result."""
         ...
 
     def close(self) -> None:
@@ -74,6 +135,9 @@ class LocalExecutor:
 
     def workers(self) -> int:
         return 1
+
+    def data_parallel(self, fn: Callable[[Any, Group], Any], arg: Any, workers: int = 0) -> Any:
+        return fn(arg, SOLO)
 
     def close(self) -> None:
         pass
@@ -110,4 +174,5 @@ def open_executor(conf: ExecutorConfig | Executor | None) -> Iterator[Executor]:
         ex.close()
 
 
-__all__ = ["EXECUTORS", "Executor", "LocalExecutor", "Outcome", "make_executor", "open_executor"]
+__all__ = ["EXECUTORS", "SOLO", "Executor", "Group", "LocalExecutor", "Outcome", "make_executor",
+           "open_executor"]

@@ -10,21 +10,28 @@ Workers import ``patchrecon`` (installed on every node) and read and write the w
 path: on a real cluster it is shared storage mounted at the same path everywhere. A task whose
 worker dies (killed, out of memory, node lost) is resubmitted ``max_retries`` times, then its item
 comes back ``lost``; the other items go on.
+
+``data_parallel``: a Ray Train ``TorchTrainer`` (v2 API) of ``num_workers`` CPU workers, gloo
+process group; every worker runs ``fn(arg, Group(rank, size))``, rank 0's result comes back (as
+JSON). The run's Ray Train folder is a temporary one, removed afterwards (the stage writes its own
+checkpoints into the workspace).
 """
 
 from __future__ import annotations
 
+import json
 import logging
 import os
 import shutil
 import tempfile
 from collections.abc import Callable, Iterable, Iterator
+from pathlib import Path
 from typing import Any
 
 from ..config import ExecutorConfig
 from ..errors import PatchreconError
 from ..log import logger
-from . import Outcome
+from . import Group, Outcome
 
 INSTALL = "pip install 'patchrecon[distributed]'"
 
@@ -50,6 +57,22 @@ def _run(fn: Callable[[Any, Any], Any], box: list, item: Any) -> Any:
         _SHARED.clear()
         _SHARED[key] = ray.get(box[0])
     return fn(_SHARED[key], item)
+
+
+def _train_loop(config: dict) -> None:
+    """Ray Train worker: ``fn(arg, group)``; rank 0 reports its result as a checkpoint (result.json),
+    the others report nothing (every rank must report)."""
+    import ray.train
+
+    ctx = ray.train.get_context()
+    group = Group(ctx.get_world_rank(), ctx.get_world_size())
+    result = config["fn"](config["arg"], group)
+    if group.rank != 0:
+        ray.train.report({})
+        return
+    with tempfile.TemporaryDirectory() as d:
+        Path(d, "result.json").write_text(json.dumps(result, default=str))
+        ray.train.report({}, checkpoint=ray.train.Checkpoint.from_directory(d))
 
 
 class RayExecutor:
@@ -99,6 +122,31 @@ class RayExecutor:
         if self.conf.num_workers > 0:
             return self.conf.num_workers
         return max(1, int(self.ray.cluster_resources().get("CPU", 1)))
+
+    def data_parallel(self, fn: Callable[[Any, Group], Any], arg: Any, workers: int = 0) -> Any:
+        """``fn(arg, group)`` on a TorchTrainer of ``workers`` (0: ``workers()``) CPU workers."""
+        self._connect()
+        from ray.train import RunConfig, ScalingConfig
+        from ray.train.torch import TorchConfig, TorchTrainer
+
+        n = workers or self.workers()
+        storage = tempfile.mkdtemp(prefix="patchrecon-train-")
+        trainer = TorchTrainer(
+            _train_loop, train_loop_config={"fn": fn, "arg": arg}, torch_config=TorchConfig(backend="gloo"),
+            scaling_config=ScalingConfig(num_workers=n, use_gpu=False, resources_per_worker={"CPU": 1}),
+            run_config=RunConfig(storage_path=storage, name="patchrecon"))
+        logger.info(f"data-parallel training on Ray Train: {n} workers (gloo)")
+        try:
+            try:
+                result = trainer.fit()
+            except Exception as e:  # noqa: BLE001 - Ray Train wraps the workers' errors
+                raise PatchreconError(f"Ray Train failed: {_first_line(e)}") from e
+            if getattr(result, "error", None) is not None:
+                raise PatchreconError(f"Ray Train failed: {_first_line(result.error)}")
+            with result.checkpoint.as_directory() as d:
+                return json.loads(Path(d, "result.json").read_text())
+        finally:
+            shutil.rmtree(storage, ignore_errors=True)
 
     def close(self) -> None:
         if self._owned and self.ray.is_initialized():
@@ -156,3 +204,11 @@ class RayExecutor:
         except exc.RayError as e:  # the worker (or its node) died
             reason = str(e).strip().splitlines()[0] if str(e).strip() else ""
             return Outcome(item, lost=f"{type(e).__name__}: {reason}"[:200])
+
+
+def _first_line(e: BaseException) -> str:
+    cause = e
+    while cause.__cause__ is not None:
+        cause = cause.__cause__
+    text = str(cause).strip()
+    return f"{type(cause).__name__}: {text.splitlines()[0] if text else ''}"[:300]
