@@ -424,15 +424,26 @@ def to_dict(conf: Any) -> Any:
 
 
 def from_dict(cls: type, d: dict) -> Any:
-    """Plain dict → dataclass ``cls``; unknown keys are an error naming the key."""
+    """Plain dict → dataclass ``cls``; unknown keys and values of the wrong type are errors naming the key.
+
+    Example:
+        >>> from_dict(FusionConfig, {"max_depth_error": 1, "num_sources": 4}).max_depth_error
+        1.0
+        >>> from_dict(FusionConfig, {"num_sources": "four"})
+        Traceback (most recent call last):
+        patchrecon.errors.PatchreconError: config key 'num_sources' of FusionConfig must be int, got 'four'
+    """
+    if d is None:
+        d = {}
+    if not isinstance(d, dict):
+        raise PatchreconError(f"{cls.__name__} must be a mapping of keys to values, got {_show(d)}")
     kwargs = {}
     fields = {f.name: f for f in dataclasses.fields(cls)}
-    for k, v in (d or {}).items():
+    for k, v in d.items():
         if k not in fields:
             raise PatchreconError(f"unknown config key '{k}' for {cls.__name__}")
-        ftype = fields[k].type
-        sub = _dataclass_of(ftype)
-        kwargs[k] = from_dict(sub, v) if sub is not None and isinstance(v, dict) else _coerce(v, fields[k])
+        sub = _dataclass_of(fields[k].type)
+        kwargs[k] = from_dict(sub, v) if sub is not None else _coerce(v, fields[k], cls.__name__)
     return cls(**kwargs)
 
 
@@ -442,10 +453,39 @@ def _dataclass_of(ftype: Any) -> type | None:
     return obj if dataclasses.is_dataclass(obj) else None
 
 
-def _coerce(v: Any, f: dataclasses.Field) -> Any:
-    if isinstance(v, list) and "tuple" in str(f.type):
-        return tuple(v)
+_SCALARS = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
+
+
+def _coerce(v: Any, f: dataclasses.Field, owner: str = "") -> Any:
+    """``v`` as field ``f`` wants it (lists → tuples, ints → floats); PatchreconError when it cannot be."""
+    ftype = str(f.type)
+    if ftype.startswith(("tuple[", "list[")):
+        item = ftype[ftype.index("[") + 1:].split(",")[0].split("]")[0].strip()
+        if not isinstance(v, (list, tuple)) or not all(_fits(x, item) for x in v):
+            raise PatchreconError(f"config key '{f.name}' of {owner} must be a list of {item}, got {_show(v)}")
+        values = [float(x) if item == "float" else x for x in v]
+        return tuple(values) if ftype.startswith("tuple") else values
+    if ftype == "str" and isinstance(v, (int, float)) and not isinstance(v, bool):
+        return str(v)  # (--set values are parsed as YAML: sfm.camera_model=... stays text, 42 → '42')
+    if ftype in _SCALARS:
+        if not _fits(v, ftype):
+            raise PatchreconError(f"config key '{f.name}' of {owner} must be {ftype}, got {_show(v)}")
+        return float(v) if ftype == "float" else v
     return v
+
+
+def _fits(v: Any, typename: str) -> bool:
+    kinds = _SCALARS.get(typename)
+    if kinds is None:
+        return True
+    if isinstance(v, bool) and typename != "bool":
+        return False
+    return isinstance(v, kinds)
+
+
+def _show(v: Any) -> str:
+    text = repr(v)
+    return text if len(text) <= 40 else text[:37] + "..."
 
 
 def replace_path(conf: Any, dotted: str, value: Any) -> None:
@@ -458,6 +498,9 @@ def replace_path(conf: Any, dotted: str, value: Any) -> None:
         obj = getattr(obj, p)
     if not hasattr(obj, last):
         raise PatchreconError(f"unknown config key '{dotted}'")
+    fields = {f.name: f for f in dataclasses.fields(obj)} if dataclasses.is_dataclass(obj) else {}
+    if last in fields and value is not None:
+        value = _coerce(list(value) if isinstance(value, tuple) else value, fields[last], type(obj).__name__)
     setattr(obj, last, value)
 
 
@@ -480,6 +523,11 @@ def dump_yaml(conf: PipelineConfig, path: Path) -> None:
 def load_yaml(path: Path) -> PipelineConfig:
     try:
         d = yaml.safe_load(Path(path).read_text()) or {}
-    except (OSError, yaml.YAMLError) as e:
-        raise PatchreconError(f"cannot read config {path}: {e}") from e
-    return from_dict(PipelineConfig, d)
+    except (OSError, UnicodeDecodeError, yaml.YAMLError, ValueError, RecursionError) as e:
+        # (PyYAML raises ValueError for impossible dates such as 2024-02-30)
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise PatchreconError(f"cannot read config {path}: {first}") from e
+    try:
+        return from_dict(PipelineConfig, d)
+    except PatchreconError as e:
+        raise PatchreconError(f"config {path}: {e}") from e

@@ -27,15 +27,27 @@ from .scenes import SceneData, find_scenes, pick_sources, prepare_scene
 
 def read_image(path: Path) -> np.ndarray:
     """Image file → (H, W, 3) float32 RGB in [0, 1] (8- or 16-bit, grey or colour)."""
-    img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
-    if img is None:
+    try:
+        img = cv2.imread(str(path), cv2.IMREAD_UNCHANGED)
+    except cv2.error as e:  # e.g. more pixels than OpenCV's limit (CV_IO_MAX_IMAGE_PIXELS)
+        raise PatchreconError(f"cannot read image {path}: {str(e).strip().splitlines()[-1]}") from e
+    if img is None or img.size == 0:
         raise PatchreconError(f"cannot read image {path}")
-    scale = 65535.0 if img.dtype == np.uint16 else 255.0
-    if img.ndim == 2:
+    if img.ndim == 3 and img.shape[2] not in (1, 3, 4):
+        img = img[..., 0]  # grey + alpha (2 channels) and the like: the first channel
+    scale = _SCALES.get(img.dtype.kind + str(img.dtype.itemsize))
+    if scale is None:
+        raise PatchreconError(f"cannot read image {path}: unsupported pixel type {img.dtype}")
+    img = img.astype(np.float32)
+    if img.ndim == 2 or img.shape[2] == 1:
         img = cv2.cvtColor(img, cv2.COLOR_GRAY2BGR)
     elif img.shape[2] == 4:
         img = cv2.cvtColor(img, cv2.COLOR_BGRA2BGR)
-    return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).astype(np.float32) / scale
+    return np.clip(cv2.cvtColor(img, cv2.COLOR_BGR2RGB) / scale, 0, 1)
+
+
+_SCALES = {"u1": 255.0, "u2": 65535.0, "f4": 1.0, "f8": 1.0}
+"""Pixel type (numpy kind + bytes) → the value of white."""
 
 
 def resize_scale(width: int, height: int, max_size: int, min_hw: tuple[int, int] = (0, 0)) -> float:

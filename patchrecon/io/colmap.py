@@ -8,6 +8,7 @@ patchrecon's Scene; intrinsics stay in COLMAP's pixel convention (see ``scene.co
 from __future__ import annotations
 
 import shutil
+import struct
 import tempfile
 from pathlib import Path
 
@@ -42,12 +43,118 @@ def find_model_dir(path: Path) -> Path:
 
 
 def read_model(path: Path) -> pycolmap.Reconstruction:
-    """Read a COLMAP model (text or binary; a parent of numbered models takes the largest)."""
+    """Read a COLMAP model (text or binary; a parent of numbered models takes the largest).
+
+    A binary model's layout is checked first (``check_binary_model``): pycolmap loops forever on a
+    cut-off image name and allocates whatever a count claims.
+    """
     model_dir = find_model_dir(path)
     try:
+        if all((model_dir / f"{f}.bin").is_file() for f in MODEL_FILES):
+            check_binary_model(model_dir)
         return pycolmap.Reconstruction(model_dir)
-    except Exception as e:  # pycolmap raises ValueError/RuntimeError with its check message
+    except (Exception, MemoryError) as e:  # pycolmap raises ValueError/RuntimeError with its check message
         raise PatchreconError(f"cannot read COLMAP model {model_dir}: {e}") from e
+
+
+# -- the binary layout (COLMAP's reconstruction_io_binary) -------------------------------------------
+class _Cursor:
+    """Little-endian reads from a file's bytes; ValueError at the first read past the end."""
+
+    def __init__(self, path: Path) -> None:
+        self.name, self.data, self.pos = path.name, path.read_bytes(), 0
+
+    def take(self, fmt: str) -> tuple:
+        size = struct.calcsize("<" + fmt)
+        if self.pos + size > len(self.data):
+            raise ValueError(f"{self.name} ends at byte {len(self.data)} inside a record")
+        out = struct.unpack_from("<" + fmt, self.data, self.pos)
+        self.pos += size
+        return out
+
+    def skip(self, count: int, size: int) -> None:
+        if count * size > len(self.data) - self.pos:
+            raise ValueError(f"{self.name} announces {count} entries of {size} bytes, holds "
+                             f"{len(self.data) - self.pos}")
+        self.pos += count * size
+
+    def count(self, record_size: int) -> int:
+        """A u64 count of records of at least ``record_size`` bytes that must fit in the rest."""
+        (n,) = self.take("Q")
+        self.skip(n, record_size)
+        self.pos -= n * record_size
+        return n
+
+    def name_z(self) -> None:
+        end = self.data.find(b"\0", self.pos)
+        if end < 0:
+            raise ValueError(f"{self.name}: an image name has no terminating NUL")
+        self.pos = end + 1
+
+    def done(self) -> None:
+        if self.pos != len(self.data):
+            raise ValueError(f"{self.name}: {len(self.data) - self.pos} bytes after the last record")
+
+
+def _num_params(model_id: int) -> int:
+    try:
+        return len(pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId(model_id), 1.0, 1, 1).params)
+    except (ValueError, TypeError, RuntimeError) as e:
+        raise ValueError(f"cameras.bin: unknown camera model id {model_id}") from e
+
+
+def _check_cameras(c: _Cursor) -> None:
+    for _ in range(c.count(24)):
+        _, model_id, _, _ = c.take("IiQQ")
+        c.skip(_num_params(model_id), 8)
+
+
+def _check_images(c: _Cursor) -> None:
+    for _ in range(c.count(69)):
+        c.take("I7dI")
+        c.name_z()
+        (n,) = c.take("Q")
+        c.skip(n, 24)
+
+
+def _check_points(c: _Cursor) -> None:
+    for _ in range(c.count(51)):
+        c.take("Q3d3BdQ")
+        c.pos -= 8
+        (n,) = c.take("Q")
+        c.skip(n, 8)
+
+
+def _check_rigs(c: _Cursor) -> None:
+    for _ in range(c.count(8)):
+        _, sensors = c.take("II")
+        if sensors:
+            c.take("iI")
+        for _ in range(max(sensors - 1, 0)):
+            _, _, has_pose = c.take("iIB")
+            if has_pose:
+                c.take("7d")
+
+
+def _check_frames(c: _Cursor) -> None:
+    for _ in range(c.count(64)):
+        c.take("II7d")
+        (n,) = c.take("I")
+        c.skip(n, 16)
+
+
+_BINARY_CHECKS = {"cameras": _check_cameras, "images": _check_images, "points3D": _check_points,
+                  "rigs": _check_rigs, "frames": _check_frames}
+
+
+def check_binary_model(model_dir: Path) -> None:
+    """ValueError naming the file when a binary model's counts, names or sizes do not add up."""
+    for name, check in _BINARY_CHECKS.items():
+        path = Path(model_dir) / f"{name}.bin"
+        if path.is_file():
+            cursor = _Cursor(path)
+            check(cursor)
+            cursor.done()
 
 
 def write_model(rec: pycolmap.Reconstruction, path: Path, text: bool = False) -> Path:

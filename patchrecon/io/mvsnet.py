@@ -242,7 +242,11 @@ def read_image_names(cams_dir: Path) -> dict[int, str] | None:
     if not path.exists():
         return None
     names = {}
-    for ln in path.read_text().splitlines():
+    try:
+        text = path.read_text()
+    except (OSError, UnicodeDecodeError) as e:
+        raise PatchreconError(f"cannot read {path}: {e}") from e
+    for ln in text.splitlines():
         if ln.strip() and not ln.lstrip().startswith("#"):
             key, _, name = ln.strip().partition(" ")
             try:

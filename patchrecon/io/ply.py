@@ -138,7 +138,7 @@ def read_ply(path: Path, max_points: int | None = None) -> dict:
             if max_points is not None and count > max_points:
                 keep = np.linspace(0, count - 1, max_points).astype(np.int64)
             vertex = _read_vertices(f, fmt, elements, keep)
-    except (OSError, ValueError, UnicodeDecodeError) as e:
+    except (OSError, ValueError, UnicodeDecodeError, MemoryError) as e:
         raise PatchreconError(f"cannot read PLY {path}: {e}") from e
     return {**_unpack(vertex), "count": count}
 
@@ -153,6 +153,9 @@ def _read_header(f) -> tuple[str, list]:
         words = line.split()
         if not words or words[0] in ("comment", "obj_info"):
             continue
+        if len(words) < {"format": 2, "element": 3, "property": 3}.get(words[0], 1) \
+                or words[0] == "property" and words[1] not in _PLY_TYPES and words[1] != "list":
+            raise ValueError(f"bad header line '{line[:80]}'")
         if words[0] == "end_header":
             break
         if words[0] == "format":
@@ -181,6 +184,9 @@ def _read_vertices(f, fmt: str, elements: list, keep: np.ndarray | None) -> np.n
     if fmt == "ascii":
         dtype = np.dtype([(n, t) for n, t in props])
         rows = np.loadtxt(f, dtype=np.float64, max_rows=count, ndmin=2)
+        if rows.shape[1:] != (len(props),) and rows.size:
+            raise ValueError(f"ASCII vertices have {rows.shape[1]} values, the header {len(props)} properties")
+        rows = rows.reshape(-1, len(props))
         out = np.empty(len(rows), dtype)
         for i, n in enumerate(dtype.names):
             out[n] = rows[:, i]

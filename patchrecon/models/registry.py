@@ -6,8 +6,6 @@ Checkpoint (INTERFACES.md): ``torch.save({"model": state_dict, "model_conf": to_
 
 from __future__ import annotations
 
-import pickle
-import zipfile
 from pathlib import Path
 from typing import Any
 
@@ -57,11 +55,17 @@ def read_checkpoint(path: Path) -> dict:
         raise PatchreconError(f"checkpoint {path} does not exist")
     try:
         ckpt = torch.load(path, map_location="cpu", weights_only=True)
-    except (RuntimeError, EOFError, pickle.UnpicklingError, zipfile.BadZipFile, ValueError, OSError) as e:
-        raise PatchreconError(f"checkpoint {path} is corrupt or not a torch file: {e}") from e
-    if not isinstance(ckpt, dict) or ckpt.get("kind") != CHECKPOINT_KIND or "model" not in ckpt:
+    except Exception as e:  # a damaged zip or pickle fails in many ways (KeyError, struct.error, ...)
+        first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
+        raise PatchreconError(f"checkpoint {path} is corrupt or not a torch file: {first}") from e
+    if not isinstance(ckpt, dict) or ckpt.get("kind") != CHECKPOINT_KIND or not _state_dict(ckpt.get("model")) \
+            or not isinstance(ckpt.get("model_conf"), dict):
         raise PatchreconError(f"{path} is not a patchrecon checkpoint")
     return ckpt
+
+
+def _state_dict(obj: Any) -> bool:
+    return isinstance(obj, dict) and all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in obj.items())
 
 
 def load_checkpoint(path: Path, conf: ModelConfig | None = None) -> tuple[nn.Module, dict]:
@@ -82,7 +86,7 @@ def load_checkpoint(path: Path, conf: ModelConfig | None = None) -> tuple[nn.Mod
     model = build_model(conf)
     try:
         model.load_state_dict(ckpt["model"], strict=True)
-    except RuntimeError as e:
+    except (RuntimeError, ValueError, TypeError) as e:
         first = str(e).splitlines()[0] if str(e) else "shape mismatch"
         raise PatchreconError(f"checkpoint {path} does not fit the configured {conf.backbone} "
                               f"(widths / stages differ): {first}") from e

@@ -50,9 +50,11 @@ def collect_photos(folder: Path, min_images: int = MIN_IMAGES) -> PhotoSet:
     if not folder.is_dir():
         raise PatchreconError(f"image folder {folder} does not exist")
     paths = list_images(folder)
-    if not paths:
+    if not paths and not broken_links(folder):
         raise PatchreconError(f"no images (.jpg, .png, .tif, ...) in {folder}")
     sizes, skipped = {}, {}
+    for p in broken_links(folder):
+        skipped[p.name] = "broken symbolic link"
     for p in paths:
         size, why = probe_image(p)
         if size is None:
@@ -67,8 +69,28 @@ def collect_photos(folder: Path, min_images: int = MIN_IMAGES) -> PhotoSet:
     return PhotoSet(root=folder, names=sorted(sizes), sizes=sizes, skipped=skipped)
 
 
+MAX_PIXELS = 1 << 28
+"""Photos whose header claims more pixels than this (268 Mpx) are skipped before decoding."""
+
+
+def broken_links(folder: Path) -> list[Path]:
+    """Symbolic links with an image extension whose target is missing (``list_images`` passes them over)."""
+    from ..utils import IMAGE_EXTS
+
+    return sorted(p for p in Path(folder).iterdir()
+                  if p.is_symlink() and not p.exists() and p.suffix.lower() in IMAGE_EXTS)
+
+
 def probe_image(path: Path) -> tuple[tuple[int, int] | None, str]:
     """((width, height), '') for an image pycolmap can read, else (None, reason)."""
+    try:
+        claimed = header_size(path)
+    except OSError as e:
+        return None, f"unreadable ({e.strerror or e})"
+    if claimed is not None and claimed[0] * claimed[1] > MAX_PIXELS:
+        return None, f"{claimed[0]}x{claimed[1]} pixels claimed: more than {MAX_PIXELS}"
+    if claimed is not None and 0 in claimed:
+        return None, "zero-size image"
     try:
         bitmap = pycolmap.Bitmap.read(path, False)
     except Exception as e:  # noqa: BLE001 - any reader failure means unreadable
@@ -102,3 +124,38 @@ def _jpeg_complete(path: Path) -> bool:
         else:
             pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
     return False
+
+
+def header_size(path: Path) -> tuple[int, int] | None:
+    """(width, height) a PNG or JPEG header claims, without decoding; None for other files.
+
+    Example:
+        >>> import tempfile, struct
+        >>> p = Path(tempfile.mkdtemp()) / "a.png"
+        >>> _ = p.write_bytes(b"\\x89PNG\\r\\n\\x1a\\n" + struct.pack(">I4sII", 13, b"IHDR", 70000, 50000))
+        >>> header_size(p)
+        (70000, 50000)
+    """
+    with open(path, "rb") as f:
+        head = f.read(1 << 16)
+    if head[:8] == b"\x89PNG\r\n\x1a\n" and head[12:16] == b"IHDR" and len(head) >= 24:
+        return tuple(int.from_bytes(head[i:i + 4], "big") for i in (16, 20))
+    if head[:2] == b"\xff\xd8":
+        return _jpeg_frame_size(head)
+    return None
+
+
+def _jpeg_frame_size(data: bytes) -> tuple[int, int] | None:
+    """(width, height) of the first SOFn segment (baseline, progressive, lossless ...)."""
+    pos = 2
+    while pos + 9 <= len(data) and data[pos] == 0xFF:
+        marker = data[pos + 1]
+        if 0xC0 <= marker <= 0xCF and marker not in (0xC4, 0xC8, 0xCC):
+            return int.from_bytes(data[pos + 7:pos + 9], "big"), int.from_bytes(data[pos + 5:pos + 7], "big")
+        if marker == 0xFF:
+            pos += 1
+        elif marker == 0x01 or 0xD0 <= marker <= 0xD7:
+            pos += 2
+        else:
+            pos += 2 + int.from_bytes(data[pos + 2:pos + 4], "big")
+    return None
