@@ -6,7 +6,7 @@ PIP    := $(PY) -m pip
 STAMP  := $(VENV)/.patchrecon-installed
 DEMO_OUT ?= demo_out
 
-.PHONY: setup sysdeps demo test test-all lint bench clean
+.PHONY: setup sysdeps demo test test-all fuzz lint bench clean
 
 setup: sysdeps $(STAMP)
 
@@ -50,6 +50,11 @@ test: setup
 
 test-all: setup
 	$(VENV)/bin/pytest -q
+
+# the readers fuzzed with more examples than `make test` runs (25 a reader): 8 readers x 1300 = 10400
+FUZZ_EXAMPLES ?= 1300
+fuzz: setup
+	PATCHRECON_FUZZ_EXAMPLES=$(FUZZ_EXAMPLES) $(VENV)/bin/pytest -q -p no:cacheprovider tests/test_fuzz.py
 
 lint: setup
 	$(VENV)/bin/ruff check .
