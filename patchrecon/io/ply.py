@@ -187,6 +187,8 @@ def _read_vertices(f, fmt: str, elements: list, keep: np.ndarray | None) -> np.n
         if rows.shape[1:] != (len(props),) and rows.size:
             raise ValueError(f"ASCII vertices have {rows.shape[1]} values, the header {len(props)} properties")
         rows = rows.reshape(-1, len(props))
+        if len(rows) != max(count, 0):
+            raise ValueError(f"expected {count} vertices, found {len(rows)}")
         out = np.empty(len(rows), dtype)
         for i, n in enumerate(dtype.names):
             out[n] = rows[:, i]

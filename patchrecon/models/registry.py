@@ -64,6 +64,21 @@ def read_checkpoint(path: Path) -> dict:
     return ckpt
 
 
+def _check_fits(conf: ModelConfig, state: dict, path: Path) -> None:
+    """The network ``conf`` describes, built on the meta device (no memory), has exactly the tensor
+    shapes of ``state``: a damaged model_conf asking for huge widths never allocates them."""
+    try:
+        with torch.device("meta"):
+            want = {k: tuple(v.shape) for k, v in build_model(conf).state_dict().items()}
+    except (RuntimeError, ValueError, TypeError, OverflowError) as e:
+        raise PatchreconError(f"checkpoint {path}: its model_conf builds no network ({str(e)[:120]})") from e
+    got = {k: tuple(v.shape) for k, v in state.items()}
+    if got != want:
+        diff = sorted(set(got) ^ set(want)) or [k for k in sorted(want) if got[k] != want[k]]
+        raise PatchreconError(f"checkpoint {path} does not fit the configured {conf.backbone} "
+                              f"(widths / stages differ): first mismatch {diff[0]}")
+
+
 def _state_dict(obj: Any) -> bool:
     return isinstance(obj, dict) and all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in obj.items())
 
@@ -83,6 +98,7 @@ def load_checkpoint(path: Path, conf: ModelConfig | None = None) -> tuple[nn.Mod
     if conf.backbone != saved.backbone:
         raise PatchreconError(f"checkpoint {path} holds a '{saved.backbone}' network, "
                               f"the config asks for '{conf.backbone}'")
+    _check_fits(conf, ckpt["model"], path)
     model = build_model(conf)
     try:
         model.load_state_dict(ckpt["model"], strict=True)
