@@ -48,16 +48,21 @@ def _cmd(scene: Path, out: Path) -> list[str]:
             "--cameras", str(scene / "gt_colmap"), *TINY]
 
 
-def _run(scene: Path, out: Path) -> None:
-    r = subprocess.run(_cmd(scene, out), env=ENV, capture_output=True, text=True, timeout=TIMEOUT)
-    assert r.returncode == 0, r.stderr[-3000:]
+def _run(scene: Path, *outs: Path) -> None:
+    """Uninterrupted runs into each of ``outs``, at the same time (one thread each)."""
+    procs = [subprocess.Popen(_cmd(scene, out), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
+                              text=True) for out in outs]
+    for p in procs:
+        _, err = p.communicate(timeout=TIMEOUT)
+        assert p.returncode == 0, err[-3000:]
 
 
 @pytest.fixture(scope="module")
-def reference(scene, tmp_path_factory) -> Path:
-    out = tmp_path_factory.mktemp("kill") / "reference"
-    _run(scene, out)
-    return out
+def runs(scene, tmp_path_factory) -> tuple[Path, Path]:
+    """Two uninterrupted runs of the same inputs and seed: the reference and its repetition."""
+    root = tmp_path_factory.mktemp("kill")
+    _run(scene, root / "reference", root / "again")
+    return root / "reference", root / "again"
 
 
 def _interrupt(scene: Path, out: Path, trigger, sig: int, during=None) -> tuple[int, str, str]:
@@ -104,11 +109,10 @@ def _second_run_refused(scene: Path, out: Path):
     return check
 
 
-def test_two_seeded_runs_give_identical_depth_maps_and_clouds(scene, reference, tmp_path) -> None:
+def test_two_seeded_runs_give_identical_depth_maps_and_clouds(runs) -> None:
     """Determinism on the CPU: same seed, same inputs → bit-identical depth maps, confidences and
     cloud (the Poisson mesh is not compared: Open3D's octree is built by several threads)."""
-    out = tmp_path / "again"
-    _run(scene, out)
+    reference, out = runs
     stems = sorted(p.name for p in (reference / "depth").glob("*.pfm"))
     assert len(stems) == 10
     for name in stems:
@@ -117,20 +121,30 @@ def test_two_seeded_runs_give_identical_depth_maps_and_clouds(scene, reference, 
     assert len(read_ply(reference / "fused.ply")["xyz"]) > 200
 
 
-def test_kill_9_in_every_stage_then_rerun_gives_the_uninterrupted_cloud(scene, reference, tmp_path,
-                                                                       capsys) -> None:
+def _points(out: Path) -> dict[str, tuple]:
+    """Where a run is interrupted: (trigger, signal), by name."""
+    return {
+        "sfm": (_exists(out / ".sfm"), signal.SIGKILL),
+        "selfsupervise": (_exists(out / "checkpoints" / "adapting.pt"), signal.SIGKILL),
+        "depth": (_count(out / "depth", "*.depth.pfm", 1), signal.SIGKILL),
+        "depth-ctrl-c": (_count(out / "depth", "*.depth.pfm", 3), signal.SIGINT),
+        "fuse": (_count(out / "stereo" / "normal_maps", "*.bin", 5), signal.SIGKILL),
+        "mesh": (_exists(out / "fused.ply"), signal.SIGKILL),
+    }
+
+
+@pytest.mark.parametrize("plan", [
+    ("selfsupervise", "depth-ctrl-c", "fuse"),
+    pytest.param(("sfm", "selfsupervise", "depth", "depth-ctrl-c", "fuse", "mesh"), marks=pytest.mark.slow),
+], ids=["three-stages", "every-stage"])
+def test_kill_9_then_rerun_gives_the_uninterrupted_cloud(scene, runs, tmp_path, capsys, plan) -> None:
+    """One fresh `run` per point of ``plan``, each resuming the last; then one to the end."""
+    reference = runs[0]
     out = tmp_path / "killed"
-    points = [  # (trigger, signal): one fresh `run` per line, each resuming the previous one
-        (_exists(out / ".sfm"), signal.SIGKILL),
-        (_exists(out / "checkpoints" / "adapting.pt"), signal.SIGKILL),
-        (_count(out / "depth", "*.depth.pfm", 1), signal.SIGKILL),
-        (_count(out / "depth", "*.depth.pfm", 3), signal.SIGINT),
-        (_count(out / "stereo" / "normal_maps", "*.bin", 5), signal.SIGKILL),
-        (_exists(out / "fused.ply"), signal.SIGKILL),
-    ]
+    points = [_points(out)[name] for name in plan]
     killed = []
     for i, (trigger, sig) in enumerate(points):
-        during = _second_run_refused(scene, out) if i == 1 else None
+        during = _second_run_refused(scene, out) if plan[i] == "selfsupervise" else None
         code, stage, err = _interrupt(scene, out, trigger, sig, during)
         killed.append(stage)
         if sig == signal.SIGINT:
@@ -142,8 +156,7 @@ def test_kill_9_in_every_stage_then_rerun_gives_the_uninterrupted_cloud(scene, r
             assert code == -signal.SIGKILL, (stage, err[-2000:])
         assert (out / ".lock").exists() == (sig == signal.SIGKILL)  # SIGINT releases it
         assert not [p for p in out.rglob("*") if ".tmp" in p.name and p.suffix in (".pfm", ".bin", ".ply")]
-    assert {"selfsupervise", "depth", "fuse"} <= set(killed), killed
-    assert len(set(killed)) >= 4, killed
+    assert len(set(killed)) >= min(len(plan) - 1, 4) and {"selfsupervise", "depth"} <= set(killed), killed
     _run(scene, out)
     np.testing.assert_allclose(_sorted_points(out / "fused.ply"), _sorted_points(reference / "fused.ply"),
                                rtol=0, atol=1e-5)
