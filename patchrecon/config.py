@@ -462,7 +462,8 @@ def _coerce(v: Any, f: dataclasses.Field, owner: str = "") -> Any:
     if ftype.startswith(("tuple[", "list[")):
         item = ftype[ftype.index("[") + 1:].split(",")[0].split("]")[0].strip()
         if not isinstance(v, (list, tuple)) or not all(_fits(x, item) for x in v):
-            raise PatchreconError(f"config key '{f.name}' of {owner} must be a list of {item}, got {_show(v)}")
+            raise PatchreconError(f"config key '{f.name}' of {owner} must be a list of {item}, "
+                                  f"got {_show(v)}")
         values = [float(x) if item == "float" else x for x in v]
         return tuple(values) if ftype.startswith("tuple") else values
     if ftype == "str" and isinstance(v, (int, float)) and not isinstance(v, bool):

@@ -150,7 +150,8 @@ def test_second_holder_of_a_folder_stops_with_the_owners_pid(tmp_path: Path, cap
         assert (out / ".lock").read_text().strip() == str(holder.pid)
         assert main(["run", str(images), str(out)]) == 1
         err = capsys.readouterr().err.strip().splitlines()
-        assert len(err) == 1 and f"pid {holder.pid}" in err[0] and "in use by another patchrecon run" in err[0]
+        assert len(err) == 1 and f"pid {holder.pid}" in err[0]
+        assert "in use by another patchrecon run" in err[0]
     finally:
         holder.kill()
         holder.wait()

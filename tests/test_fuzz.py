@@ -30,8 +30,8 @@ from patchrecon import config as cfg
 from patchrecon.data.dataset import read_image
 from patchrecon.errors import PatchreconError
 from patchrecon.io import colmap, mvsnet
-from patchrecon.io.ply import read_ply, write_ply
 from patchrecon.io.pfm import read_pfm, write_pfm
+from patchrecon.io.ply import read_ply, write_ply
 from patchrecon.sfm.photos import collect_photos, probe_image
 
 EXAMPLES = int(os.environ.get("PATCHRECON_FUZZ_EXAMPLES", "25"))
@@ -262,7 +262,8 @@ def test_fuzz_checkpoints(tmp_path, checkpoint_bytes, data, how):
             ["backbone", "feature_channels", "num_depths", "reg_channels", "channels_last", "nope"]), _LEAF,
             max_size=4))
         ckpt = {"kind": data.draw(st.sampled_from(["patchrecon-checkpoint", "other"])),
-                "model": data.draw(st.sampled_from([{}, {"w": torch.zeros(2)}, "x"])), "model_conf": model_conf}
+                "model": data.draw(st.sampled_from([{}, {"w": torch.zeros(2)}, "x"])),
+                "model_conf": model_conf}
         torch.save(ckpt, path)
     got = _either(load_checkpoint, path)
     assert got is None or isinstance(got[0], torch.nn.Module)
@@ -271,8 +272,9 @@ def test_fuzz_checkpoints(tmp_path, checkpoint_bytes, data, how):
 
 # -- YAML configs -----------------------------------------------------------------------------
 CONFIG = yaml.safe_dump(cfg.to_dict(cfg.preset("fast")), sort_keys=False)
-_YAML_ODD = st.sampled_from(["", "~", "[]", "{}", "[1, 2]", "yes", "-3", "1e400", ".nan", "'x'", "!!binary aGk=",
-                             "2024-02-30", "{a: 1}", "&a [*a]", "\t", ": :", "- - -", "0x1F", "[a, [b, [c]]]"])
+_YAML_ODD = st.sampled_from(["", "~", "[]", "{}", "[1, 2]", "yes", "-3", "1e400", ".nan", "'x'",
+                             "!!binary aGk=", "2024-02-30", "{a: 1}", "&a [*a]", "\t", ": :", "- - -", "0x1F",
+                             "[a, [b, [c]]]"])
 
 
 def _check_types(conf) -> None:
@@ -388,6 +390,7 @@ def test_photo_folder_with_bad_files_skips_them_with_a_warning_naming_them(tmp_p
     photos = collect_photos(folder)
     assert photos.names == ["alias.png", "good 0.png", "good 1.jpg", "good 2.png", "good 3.png"]
     assert set(photos.skipped) == {"cut.jpg", "empty.png", "huge.png", "text.tif", "gone.jpg"}
-    assert photos.skipped["gone.jpg"] == "broken symbolic link" and "60000x60000" in photos.skipped["huge.png"]
+    assert photos.skipped["gone.jpg"] == "broken symbolic link"
+    assert "60000x60000" in photos.skipped["huge.png"]
     warning = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
     assert len(warning) == 1 and all(n in warning[0] for n in photos.skipped)

@@ -27,7 +27,8 @@ TINY = ["--weights", "none", "--mesh", "--min-consistent-views", "2", "--conf-th
     a for s in ("model.feature_channels=[8,4,4]", "model.num_depths=[8,8,4]", "model.reg_channels=4",
                 "selfsup.steps=4", "selfsup.checkpoint_every=1", "selfsup.height=64", "selfsup.width=96",
                 "selfsup.max_image_size=128", "selfsup.eval_views=1", "train.num_sources=2",
-                "loss.w_feature=0.0", "sfm.num_threads=1", "mesh.depth=5", "mesh.min_points=10", "depth.num_views=3")
+                "loss.w_feature=0.0", "sfm.num_threads=1", "mesh.depth=5", "mesh.min_points=10",
+                "depth.num_views=3")
     for a in ("--set", s)]
 """A run of seconds: a tiny cascade from random init (seeded), 4 adaptation steps, no VGG term."""
 
@@ -150,8 +151,9 @@ def test_kill_9_then_rerun_gives_the_uninterrupted_cloud(scene, runs, tmp_path, 
         if sig == signal.SIGINT:
             assert code == 130, err[-2000:]
             last = err.strip().splitlines()[-1]
-            assert re.fullmatch(r"interrupted in stage depth \(\d of 5 views done, stopped at view \d+\.png\): "
-                                r"rerun the same command to continue where it stopped", last), last
+            where = r"stage depth \(\d of 5 views done, stopped at view \d+\.png\)"
+            rest = "rerun the same command to continue where it stopped"
+            assert re.fullmatch(f"interrupted in {where}: {rest}", last), last
         else:
             assert code == -signal.SIGKILL, (stage, err[-2000:])
         assert (out / ".lock").exists() == (sig == signal.SIGKILL)  # SIGINT releases it

@@ -60,7 +60,8 @@ def test_out_of_range_depths_are_dropped_or_kept(ws: Path, monkeypatch, keep: bo
     for v in views:
         d, c = read_pfm(ws / "depth" / f"{v.stem}.depth.pfm"), read_pfm(ws / "depth" / f"{v.stem}.conf.pfm")
         # the network sees the images padded to 96 px wide (a multiple of 32); the map is cropped to 80
-        ramp = np.linspace(0.5 * v.depth_min, 1.5 * v.depth_max, 96, dtype=np.float32)[None, :80].repeat(64, 0)
+        ramp = np.linspace(0.5 * v.depth_min, 1.5 * v.depth_max, 96, dtype=np.float32)[None, :80]
+        ramp = ramp.repeat(64, 0)
         inside = (ramp >= v.depth_min) & (ramp <= v.depth_max)
         inside[0, :3] = False  # the planted NaN, −1 and inf
         outside = ~inside
@@ -134,7 +135,8 @@ def test_compiled_cost_volume_matches_eager(compiled_everywhere) -> None:
     assert (compiled - eager).abs().max() < 1e-3 * 6.0
 
 
-def test_a_failed_compile_falls_back_to_eager_with_one_warning(compiled_everywhere, monkeypatch, caplog) -> None:
+def test_a_failed_compile_falls_back_to_eager_with_one_warning(compiled_everywhere, monkeypatch,
+                                                               caplog) -> None:
     torch.manual_seed(2)
     model = build_model(ModelConfig(feature_channels=(8, 4, 4), num_depths=(8, 8, 4), reg_channels=4)).eval()
     args = _small_inputs()
@@ -187,7 +189,8 @@ def test_vgg_feature_term_is_lowest_at_the_true_depth(monkeypatch, tmp_path) -> 
 def test_help_lists_every_stage(capsys) -> None:
     assert main(["--help"]) == 0
     out = capsys.readouterr().out
-    commands = {line.split()[1] for line in out.splitlines() if line.startswith("│ ") and len(line.split()) > 2}
+    rows = [line.split() for line in out.splitlines() if line.startswith("│ ")]
+    commands = {r[1] for r in rows if len(r) > 2}
     assert set(STAGES) | {"run"} <= commands, commands
     assert main(["run", "--help"]) == 0
     run_help = " ".join(capsys.readouterr().out.split())
@@ -211,8 +214,8 @@ ERRORS = {
     "yaml of the wrong shape": (lambda t: ["fuse", str(t), "--config", str(_write(t / "c.yaml", "- 1\n"))],
                                 "must be a mapping"),
     "no scene.json": (lambda t: ["depth", str(t / "empty")], "scene.json"),
-    "too few photos": (lambda t: ["sfm", str(make_plane_scene(t / "two", n_views=2) / "images"), str(t / "o")],
-                       "at least 3"),
+    "too few photos": (lambda t: ["sfm", str(make_plane_scene(t / "two", n_views=2) / "images"),
+                                  str(t / "o")], "at least 3"),
     "corrupt checkpoint": (lambda t: ["depth", str(make_plane_scene(t / "w", n_views=3, sources=True)),
                                       "--weights", str(_write(t / "bad.pt", "PK\x03\x04 cut"))], "bad.pt"),
     "corrupt PFM in fuse": (lambda t: ["fuse", str(_bad_depth(t))], "PFM"),

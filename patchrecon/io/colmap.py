@@ -98,7 +98,8 @@ class _Cursor:
 
 def _num_params(model_id: int) -> int:
     try:
-        return len(pycolmap.Camera.create_from_model_id(1, pycolmap.CameraModelId(model_id), 1.0, 1, 1).params)
+        model = pycolmap.CameraModelId(model_id)
+        return len(pycolmap.Camera.create_from_model_id(1, model, 1.0, 1, 1).params)
     except (ValueError, TypeError, RuntimeError) as e:
         raise ValueError(f"cameras.bin: unknown camera model id {model_id}") from e
 

@@ -185,7 +185,8 @@ def _read_vertices(f, fmt: str, elements: list, keep: np.ndarray | None) -> np.n
         dtype = np.dtype([(n, t) for n, t in props])
         rows = np.loadtxt(f, dtype=np.float64, max_rows=count, ndmin=2)
         if rows.shape[1:] != (len(props),) and rows.size:
-            raise ValueError(f"ASCII vertices have {rows.shape[1]} values, the header {len(props)} properties")
+            raise ValueError(f"ASCII vertices have {rows.shape[1]} values, the header "
+                             f"{len(props)} properties")
         rows = rows.reshape(-1, len(props))
         if len(rows) != max(count, 0):
             raise ValueError(f"expected {count} vertices, found {len(rows)}")

@@ -58,8 +58,8 @@ def read_checkpoint(path: Path) -> dict:
     except Exception as e:  # a damaged zip or pickle fails in many ways (KeyError, struct.error, ...)
         first = str(e).strip().splitlines()[0] if str(e).strip() else type(e).__name__
         raise PatchreconError(f"checkpoint {path} is corrupt or not a torch file: {first}") from e
-    if not isinstance(ckpt, dict) or ckpt.get("kind") != CHECKPOINT_KIND or not _state_dict(ckpt.get("model")) \
-            or not isinstance(ckpt.get("model_conf"), dict):
+    if not isinstance(ckpt, dict) or ckpt.get("kind") != CHECKPOINT_KIND \
+            or not _state_dict(ckpt.get("model")) or not isinstance(ckpt.get("model_conf"), dict):
         raise PatchreconError(f"{path} is not a patchrecon checkpoint")
     return ckpt
 
@@ -80,7 +80,8 @@ def _check_fits(conf: ModelConfig, state: dict, path: Path) -> None:
 
 
 def _state_dict(obj: Any) -> bool:
-    return isinstance(obj, dict) and all(isinstance(k, str) and isinstance(v, torch.Tensor) for k, v in obj.items())
+    return isinstance(obj, dict) and all(isinstance(k, str) and isinstance(v, torch.Tensor)
+                                         for k, v in obj.items())
 
 
 def load_checkpoint(path: Path, conf: ModelConfig | None = None) -> tuple[nn.Module, dict]:
