@@ -228,6 +228,9 @@ def _acquire_lock(path: Path) -> int:
             os.close(fd)
             raise PatchreconError(f"{path.parent} is in use by another patchrecon run (pid {owner or '?'}, "
                                   f"lock file {path}): wait for it to finish or stop it") from None
+        except OSError as e:  # a file system without flock (some network mounts): run unlocked
+            logger.warning(f"cannot lock {path} ({e.strerror or e}): a second run here would not be stopped")
+            return fd
         if not path.exists() or os.stat(path).st_ino != os.fstat(fd).st_ino:
             os.close(fd)  # the holder removed the file while we waited for it: lock the new one
             continue
