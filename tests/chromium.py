@@ -55,7 +55,7 @@ class Chromium:
         self.port = self._port()
         self.width, self.height, self._id = width, height, 0
 
-    def _port(self, timeout: float = 30.0) -> int:
+    def _port(self, timeout: float = 60.0) -> int:
         marker = self.profile / "DevToolsActivePort"
         t0 = time.monotonic()
         while time.monotonic() - t0 < timeout:
