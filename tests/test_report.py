@@ -164,6 +164,20 @@ def test_mesh_is_drawn_and_decimated(synthetic, tmp_path):
     assert "mesh (mesh.ply)" not in text  # not listed as missing
 
 
+def test_unreadable_files_become_warnings_not_a_failure(synthetic, tmp_path):
+    ws = make_workspace(synthetic, tmp_path / "ws", parts=("images", "sparse", "scene", "depth", "fused"))
+    ws.scene_json.write_text("{not json")
+    ws.fused_ply.write_bytes(b"ply\nformat binary_little_endian 1.0\nelement vertex 9\n")
+    ws.summary_json.write_text("[1, 2")
+    write_pfm(ws.depth_path("001"), np.zeros((2, 2), np.float32))
+    ws.depth_path("002").write_bytes(b"Pf\ngarbage")
+    text = write_report(ws.root).read_text()
+    assert "is not a valid scene file" in text and "cannot read PLY" in text and "summary.json" in text
+    assert "SfM points (" in text  # cameras and points from sparse/ instead
+    assert "fused cloud (fused.ply): run `patchrecon fuse WS`" in text
+    assert text.count('<img src="data:image/png') >= 2 * (NUM_VIEWS - 1)  # the other views' maps
+
+
 def test_empty_workspace_still_gets_a_report(tmp_path):
     (tmp_path / "ws").mkdir()
     text = write_report(tmp_path / "ws").read_text()

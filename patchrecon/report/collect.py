@@ -14,7 +14,6 @@ from pathlib import Path
 import numpy as np
 
 from ..errors import PatchreconError
-from ..log import logger
 from ..workspace import Workspace
 from .config import ReportConfig
 
@@ -74,29 +73,44 @@ def collect(root: Path, conf: ReportConfig | None = None) -> Contents:
     ws = Workspace(Path(root))
     if not ws.root.is_dir():
         raise PatchreconError(f"workspace {ws.root} does not exist")
-    summary = ws.read_summary()
-    views, cameras_from = read_views(ws, summary)
-    cloud = read_cloud(ws, conf.max_points)
-    contents = Contents(ws.root, summary, _read_text(ws.config_yaml), views, cameras_from, cloud,
-                        read_mesh(ws, conf.max_faces), read_loss(ws.logs / "selfsup_log.csv"), [], [])
+    problems: list[str] = []
+    summary = read_summary(ws, problems)
+    views, cameras_from = read_views(ws, summary, problems)
+    cloud = read_cloud(ws, conf.max_points, problems)
+    mesh = read_mesh(ws, conf.max_faces, problems)
+    contents = Contents(ws.root, summary, _read_text(ws.config_yaml), views, cameras_from, cloud, mesh,
+                        read_loss(ws.logs / "selfsup_log.csv"), [], [])
     contents.missing = find_missing(ws, contents)
-    contents.warnings = find_warnings(summary, views)
+    contents.warnings = problems + find_warnings(summary, views)
     return contents
+
+
+def read_summary(ws: Workspace, problems: list[str]) -> dict:
+    """summary.json, {} (and a problem) when it cannot be read."""
+    try:
+        summary = ws.read_summary()
+    except (OSError, ValueError) as e:
+        problems.append(f"cannot read {ws.summary_json}: {e}")
+        return {}
+    return summary if isinstance(summary, dict) else {}
 
 
 def _read_text(path: Path) -> str | None:
     return path.read_text() if path.is_file() else None
 
 
-def read_views(ws: Workspace, summary: dict) -> tuple[list[ViewEntry], str]:
+def read_views(ws: Workspace, summary: dict, problems: list[str]) -> tuple[list[ViewEntry], str]:
     """Views from scene.json (with sources and ranges), else the cameras of sparse/, else none."""
     if ws.scene_json.is_file():
-        return _scene_views(ws, summary), "scene.json"
+        try:
+            return _scene_views(ws, summary), "scene.json"
+        except PatchreconError as e:
+            problems.append(str(e))
     if ws.sparse.is_dir():
         try:
             return _sparse_views(ws), "sparse/"
         except PatchreconError as e:
-            logger.warning("report: cannot read the cameras of %s: %s", ws.sparse, e)
+            problems.append(f"cannot read the cameras of {ws.sparse}: {e}")
     return [], ""
 
 
@@ -134,7 +148,7 @@ def _with_files(ws: Workspace, v: ViewEntry) -> ViewEntry:
     return v
 
 
-def read_cloud(ws: Workspace, max_points: int) -> dict | None:
+def read_cloud(ws: Workspace, max_points: int, problems: list[str]) -> dict | None:
     """The fused cloud (an even subsample), else the SfM points, else None."""
     from ..io.ply import read_ply
 
@@ -143,7 +157,7 @@ def read_cloud(ws: Workspace, max_points: int) -> dict | None:
             ply = read_ply(ws.fused_ply, max_points=max_points)
             return {"xyz": ply["xyz"], "colors": ply["colors"], "count": ply["count"], "label": "fused cloud"}
         except PatchreconError as e:
-            logger.warning("report: %s", e)
+            problems.append(str(e))
     return _sparse_points(ws, max_points)
 
 
@@ -165,7 +179,7 @@ def _sparse_points(ws: Workspace, max_points: int) -> dict | None:
     return {"xyz": xyz, "colors": colors, "count": len(rec.points3D), "label": "SfM points"}
 
 
-def read_mesh(ws: Workspace, max_faces: int) -> dict | None:
+def read_mesh(ws: Workspace, max_faces: int, problems: list[str]) -> dict | None:
     """mesh.ply (decimated to ``max_faces``) or None."""
     if not ws.mesh_ply.is_file():
         return None
@@ -174,6 +188,7 @@ def read_mesh(ws: Workspace, max_faces: int) -> dict | None:
     mesh = o3d.io.read_triangle_mesh(str(ws.mesh_ply))
     total = len(mesh.triangles)
     if total == 0:
+        problems.append(f"{ws.mesh_ply} holds no triangles (or cannot be read)")
         return None
     if total > max_faces:
         mesh = mesh.simplify_quadric_decimation(max_faces)
@@ -215,7 +230,7 @@ def find_missing(ws: Workspace, c: Contents) -> list[str]:
         "cameras": bool(c.views),
         "sources and depth ranges": c.cameras_from == "scene.json",
         "depth maps": any(v.depth for v in c.views),
-        "fused cloud": ws.fused_ply.is_file(),
+        "fused cloud": c.cloud is not None and c.cloud["label"] == "fused cloud",
         "mesh": c.mesh is not None,
         "self-supervision loss curve": bool(c.loss),
     }
