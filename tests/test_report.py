@@ -95,6 +95,8 @@ def test_full_report_is_one_offline_file_with_every_section(full_report):
     assert path == ws.root / "report.html"
     assert 4e6 < path.stat().st_size < 12e6  # plotly.js (~4.8 MB) + a 20 k point cloud + thumbnails
     assert not EXTERNAL.search(text)
+    styles = "".join(re.findall(r"<style>(.*?)</style>", text, re.S))
+    assert styles and "http" not in styles and "@import" not in styles
     assert text.count("<script") == 1 + 3  # plotly.js, the 3D view, the P/R curve, the loss curve
     assert text.count('<img src="data:image/') == 4 * NUM_VIEWS  # photo, depth, confidence, kept per view
     assert 'id="scene3d"' in text and 'id="prcurve"' in text and 'id="losscurve"' in text
