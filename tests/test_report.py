@@ -113,6 +113,8 @@ def test_report_lists_sources_best_first_and_depth_range(full_report, synthetic)
     v = scene.views[2]
     assert f"sources (best first): {', '.join(scene.views[j].name for j in (0, 1, 3, 4))}" in text
     assert f"depth range {v.depth_min:.4g} – {v.depth_max:.4g}" in text
+    covers = [float(x) for x in re.findall(r"the fused cloud covers ([0-9.]+) of its depth pixels", text)]
+    assert len(covers) == NUM_VIEWS and min(covers) > 0.6  # the GT cloud on the GT depth maps
 
 
 def test_kept_mask_marks_the_pixels_the_cloud_lands_on(synthetic):
@@ -146,14 +148,14 @@ def test_sfm_only_workspace_shows_cameras_and_sparse_points_and_says_what_is_mis
                  "self-supervision loss curve"):
         assert what in text
     assert "SfM points (" in text and text.count('<img src="data:image/') == NUM_VIEWS  # photos only
-    assert text.count("no depth") == NUM_VIEWS and text.count("no fusion") == NUM_VIEWS
+    assert text.count("no depth") == NUM_VIEWS and text.count("no fused") == NUM_VIEWS
 
 
 def test_workspace_without_cloud_gets_maps_but_no_kept_column(synthetic, tmp_path):
     ws = make_workspace(synthetic, tmp_path / "ws", parts=("images", "scene", "depth"))
     text = write_report(ws.root).read_text()
     assert "fused cloud (fused.ply): run `patchrecon fuse WS`" in text
-    assert text.count('<img src="data:image/') == 3 * NUM_VIEWS and text.count("no fusion") == NUM_VIEWS
+    assert text.count('<img src="data:image/') == 3 * NUM_VIEWS and text.count("no fused") == NUM_VIEWS
     assert 'id="scene3d"' in text  # the cameras alone
 
 

@@ -2,7 +2,7 @@
 
 ``main(ws)`` reads whatever the workspace holds (``collect``) and writes ``WS/report.html``:
 the run summary, a plotly 3D view of the fused cloud, mesh and camera frusta (``figures``), per-view
-thumbnails photo | depth | confidence | fusion kept (``thumbs``), the self-supervision loss curve
+thumbnails photo | depth | confidence | fused cloud on the view (``thumbs``), the self-supervision loss curve
 and, given ground truth, the metrics with precision / recall curves (``metrics``). Missing parts
 are listed with the command that makes them. Nothing in the page is fetched from the network.
 
@@ -127,7 +127,7 @@ def _views(contents: Contents, conf: ReportConfig) -> str:
 
 
 KEPT_MAX_POINTS = 2_000_000
-"""Points of fused.ply read to mark the pixels fusion kept (an even stride above this)."""
+"""Points of fused.ply read to mark the pixels the cloud covers (an even stride above this)."""
 
 
 def _kept_points(contents: Contents):

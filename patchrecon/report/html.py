@@ -158,17 +158,27 @@ def depth_table(res: dict, title: str) -> str:
 
 
 def view_block(v: ViewEntry, t: Thumbs, width: int) -> str:
-    """One view: its name, depth range, sources (best first), kept share and four thumbnails."""
+    """One view: its name, depth range, sources (best first), what fusion kept and four thumbnails."""
     rng = f"{v.depth_range[0]:.4g} – {v.depth_range[1]:.4g} ({v.range_kind})" if v.depth_range else "–"
-    share = v.kept_share if v.kept_share is not None else t.kept_share
     src = ", ".join(v.sources[:10]) + (" …" if len(v.sources) > 10 else "") if v.sources else "–"
-    meta = (f"<b>{esc(v.name)}</b> · {v.width}×{v.height} · depth range {esc(rng)} · "
-            f"fusion kept {esc(fmt(share, 3))} of its pixels<br>sources (best first): {esc(src)}")
+    meta = (f"<b>{esc(v.name)}</b> · {v.width}×{v.height} · depth range {esc(rng)}{_kept_text(v, t)}"
+            f"<br>sources (best first): {esc(src)}")
     figs = "".join(_thumb(uri, cap, width, v) for uri, cap in (
         (t.photo, "photo"), (t.depth, "depth (2–98 %)"), (t.conf, "confidence (0–1)"),
-        (t.kept, "fusion kept")))
+        (t.kept, "fused cloud on this view")))
     return (f'<div class="view" data-view="{esc(v.stem)}"><div class="meta">{meta}</div>'
             f'<div class="thumbs">{figs}</div></div>')
+
+
+def _kept_text(v: ViewEntry, t: Thumbs) -> str:
+    """Fusion's own share (kept as reference or merged into another view's point, summary.json) and
+    the share of the view's depth pixels the fused cloud lands on (the green of the fourth image)."""
+    out = ""
+    if v.kept_share is not None:
+        out += f" · fusion kept {fmt(v.kept_share, 3)} of its pixels"
+    if t.kept_share is not None:
+        out += f" · the fused cloud covers {fmt(t.kept_share, 3)} of its depth pixels"
+    return esc(out)
 
 
 def _thumb(uri: str | None, caption: str, width: int, v: ViewEntry) -> str:

@@ -1,9 +1,12 @@
-"""Per-view thumbnails: photo | depth | confidence | what fusion kept, as data URIs.
+"""Per-view thumbnails: photo | depth | confidence | the fused cloud on this view, as data URIs.
 
 Depth is coloured like the depth stage's previews (TURBO over the 2–98th percentile of the valid
-depths, invalid pixels black), confidence as grey levels over [0, 1]. "Kept" is read back from the
-fused cloud, not from fusion's internals: a pixel is kept when a fused point projects onto it
-within ``kept_depth_error`` of the view's depth; the photo is dimmed and those pixels tinted green.
+depths, invalid pixels black), confidence as grey levels over [0, 1]. The fourth image is read back
+from fused.ply, not from fusion's internals: a pixel is green when a fused point (from any
+reference view) projects onto it within ``kept_depth_error`` of the view's depth. It shows where
+the view's depth made it into the cloud; fusion's own per-view share (pixels kept as reference or
+merged into another view's point, summary.json) is smaller, since a surface can be fused from
+other references without this view's pixel passing the test.
 """
 
 from __future__ import annotations
