@@ -9,7 +9,8 @@ cluster before it starts the next (``FusionConfig.cluster_views``).
 Growth: from the lowest-numbered view not yet taken, repeatedly add the view with the strongest
 links into the cluster (a link i–s weighs 1 / (rank + 1) for s the rank-th source of i, both ways
 summed; ties to the lower index) until K views; a cluster whose component runs out continues from
-the next untaken view.
+the next untaken view. Inside a cluster the views keep the scene's order (fusion merges the
+references' points in that order: the closer it stays to the one-piece order, the closer the cloud).
 """
 
 from __future__ import annotations
@@ -36,8 +37,8 @@ def link_weights(sources: dict[int, list[int]]) -> dict[int, dict[int, float]]:
 
 
 def cluster_views(sources: dict[int, list[int]], max_views: int) -> list[list[int]]:
-    """The views of ``sources`` in clusters of at most ``max_views``, each in growth order; one
-    cluster in index order when ``max_views`` is 0 or the scene is not larger.
+    """The views of ``sources`` in clusters of at most ``max_views``, each in index order; one
+    cluster when ``max_views`` is 0 or the scene is not larger.
 
     Example:
         >>> ring = {i: [(i + 1) % 6, (i - 1) % 6] for i in range(6)}
@@ -62,7 +63,7 @@ def cluster_views(sources: dict[int, list[int]], max_views: int) -> list[list[in
             for n, w in weights.get(j, {}).items():
                 if n not in taken:
                     gain[n] = gain.get(n, 0.0) + w
-        clusters.append(cluster)
+        clusters.append(sorted(cluster))
     return clusters
 
 
