@@ -46,7 +46,11 @@ def run(images: Path, out: Path, conf: PipelineConfig | None = None,
     it stopped. A rerun continues from the finished stages and views."""
     if not Path(images).is_dir():
         raise PatchreconError(f"image folder {images} does not exist")
-    with Workspace(out).lock():
+    ws = Workspace(out)
+    with ws.lock():
+        stale = ws.remove_stale_temps()
+        if stale:
+            logger.info(f"removed {len(stale)} temporary file(s) an interrupted run left in {ws.root}")
         return _run(images, out, conf, opts)
 
 

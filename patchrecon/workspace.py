@@ -199,6 +199,16 @@ class Workspace:
             self.lock_file.unlink(missing_ok=True)
             os.close(fd)
 
+    def remove_stale_temps(self) -> list[Path]:
+        """Delete the temporary files ``atomic_path`` left behind in a killed run (``.<stem>.*.tmp*``).
+
+        Call it only while holding ``lock()``: then no writer of this folder is alive.
+        """
+        stale = [p for p in self.root.rglob(".*.tmp*") if p.is_file() and _is_atomic_temp(p.name)]
+        for p in stale:
+            p.unlink(missing_ok=True)
+        return stale
+
     # -- summary -------------------------------------------------------------------------------
     def read_summary(self) -> dict:
         if self.summary_json.exists():
@@ -210,6 +220,17 @@ class Workspace:
         summary = self.read_summary()
         summary[stage] = info
         write_json_atomic(self.summary_json, summary)
+
+
+def _is_atomic_temp(name: str) -> bool:
+    """``.<stem>.<8 random chars>.tmp<suffix>``, the names ``atomic_path`` gives its temporary files.
+
+    Example:
+        >>> _is_atomic_temp(".003.depth.k2j_8x1a.tmp.pfm"), _is_atomic_temp(".gitignore")
+        (True, False)
+    """
+    head, sep, _ = name.rpartition(".tmp")
+    return name.startswith(".") and bool(sep) and len(head.rsplit(".", 1)[-1]) == 8
 
 
 def _acquire_lock(path: Path) -> int:

@@ -101,6 +101,18 @@ def _sorted_points(ply: Path) -> np.ndarray:
     return rows[np.lexsort(rows[:, ::-1].T)]
 
 
+def _all_complete(out: Path) -> None:
+    """Every depth-stage and fusion output under its final name reads back whole."""
+    from patchrecon.io.colmap_dense import read_colmap_array
+
+    for f in (out / "depth").glob("[!.]*.pfm"):
+        assert read_pfm(f).shape == (96, 128), f
+    for f in (out / "stereo").rglob("[!.]*.bin"):
+        assert read_colmap_array(f).shape[:2] == (96, 128), f
+    if (out / "fused.ply").exists():
+        assert len(read_ply(out / "fused.ply")["xyz"]) > 0
+
+
 def _second_run_refused(scene: Path, out: Path):
     """While ``pid`` runs in ``out``, a second `run` there stops at once with one line."""
     def check(pid: int) -> None:
@@ -157,12 +169,13 @@ def test_kill_9_then_rerun_gives_the_uninterrupted_cloud(scene, runs, tmp_path, 
         else:
             assert code == -signal.SIGKILL, (stage, err[-2000:])
         assert (out / ".lock").exists() == (sig == signal.SIGKILL)  # SIGINT releases it
-        assert not [p for p in out.rglob("*") if ".tmp" in p.name and p.suffix in (".pfm", ".bin", ".ply")]
+        _all_complete(out)  # (a killed writer's temporary file may stay: hidden, named .tmp)
     assert len(set(killed)) >= min(len(plan) - 1, 4) and {"selfsupervise", "depth"} <= set(killed), killed
     _run(scene, out)
     np.testing.assert_allclose(_sorted_points(out / "fused.ply"), _sorted_points(reference / "fused.ply"),
                                rtol=0, atol=1e-5)
     assert (out / "mesh.ply").exists() and not (out / ".lock").exists()
+    assert [p.name for p in out.rglob("*") if ".tmp" in p.name] == []  # the rerun swept them
     err = capsys.readouterr().err.strip().splitlines()
     assert len(err) == 1 and re.fullmatch(r"error: \S+ is in use by another patchrecon run \(pid \d+, lock "
                                           r"file \S+\.lock\): wait for it to finish or stop it", err[0]), err
