@@ -295,15 +295,24 @@ class FusionConfig:
     rule: str = "visibility"
     """Per-pixel N2 when ``min_consistent_views`` is 0: 'visibility' (N2 from the sources that see the
     point), 'dynamic' (fewer views within tighter thresholds) or 'fixed'."""
-    adaptive_share: float = 0.25
-    """Visibility rule: share of the sources that see a point that must agree (≤ 8 → 2, 9–12 → 3,
-    13+ → 4). Tuned on 9 synthetic presets (seed 11, 12 views: mean F@2 at 0.25 ≥ 0.3 > 0.4); held out
-    (seed 951): within 0.002–0.008 of the best fixed N2 on the orbit presets, 0.016–0.018 below N2 = 4
-    on the two facade presets (pipelines/fusion_study.py)."""
+    adaptive_share: float = 0.4
+    """Visibility rule: share of the sources that see a point (within ``adaptive_seen_angle``) that
+    must agree: ≤ 5 → 2, 6–7 → 3, 8+ → 4. Tuned on 9 synthetic presets (seed 11, 12 views) together
+    with the two angles below; held out (seed 951) within −0.004..+0.002 F@2 of the best fixed N2 on
+    every preset, at or above it on 7 of 9 (pipelines/fusion_study.py; the angle-free rule at 0.25:
+    −0.018..−0.002)."""
     adaptive_min: int = 2
     """Fewest agreeing sources the adaptive rules accept."""
     adaptive_max: int = 4
     """Most agreeing sources the adaptive rules ask for (the paper's N2)."""
+    adaptive_angle: float = 15.0
+    """Visibility rule: a source that agrees at a triangulation angle below this (degrees) counts as
+    angle / adaptive_angle of a view — a small baseline confirms a wrong depth too (frontal captures,
+    facades: +0.02 F@2); 0 = every agreeing source counts 1."""
+    adaptive_seen_angle: float = 40.0
+    """Visibility rule: sources that see the point at a triangulation angle above this (degrees) are
+    not counted as seeing it — they rarely confirm it (foreshortening), so on an orbit they would
+    raise N2 for nothing; 0 = all are counted."""
     occlusion_margin: float = 0.05
     """A source does not see a point whose depth there is this share behind the source's own depth."""
     max_reproj_error: float = 1.0

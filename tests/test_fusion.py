@@ -265,13 +265,43 @@ def test_visibility_rule_needs_a_share_of_the_views_that_see_the_point():
     keep, agree = visibility(trips([10, 10, 5, 5, 2, 7, 7], [4, 3, 2, 1, 2, 3, 2]), conf)
     assert keep.tolist() == [True, False, True, False, True, True, False]
     assert agree.sum(0).tolist() == [4, 3, 2, 1, 2, 3, 2]
-    keep, _ = visibility(trips([10, 10, 8, 9], [3, 2, 2, 2]), FusionConfig())  # 10 → 3, 8 → 2, 9 → 3
+    keep, _ = visibility(trips([10, 10, 8, 9], [3, 2, 2, 2]), FusionConfig(adaptive_share=0.25))  # 10 → 3, 8 → 2
     assert keep.tolist() == [True, False, True, False]
     # dynamic: 2 views at 0.2 px pass (within 2/4 of 1 px); 2 views at 0.7 px do not, 4 do
     t = trips([10] * 3, [2, 2, 4])
     for r in t:
         r.reproj[1:] = np.where(r.good[1:], 0.7, np.inf)
     assert dynamic(t, conf)[0].tolist() == [True, False, True]
+
+
+def test_visibility_rule_weighs_agreement_by_triangulation_angle():
+    from patchrecon.fusion.geometry import RoundTrip
+    from patchrecon.fusion.rules import visibility
+
+    def trips(angles, agree, seen=None):  # S sources × N pixels
+        angles, agree = np.asarray(angles, np.float32), np.asarray(agree, bool)
+        seen = agree if seen is None else np.asarray(seen, bool)
+        n = angles.shape[1]
+        z = np.zeros(n, np.float32)
+        return [RoundTrip(g, z + 1, z, z, np.zeros(n, np.int64), np.zeros((2, n), np.float32), z + 1, s, a)
+                for a, g, s in zip(angles, agree, seen, strict=True)]
+
+    conf = FusionConfig(adaptive_share=0.4, adaptive_angle=15, adaptive_seen_angle=40)
+    # 8 sources see pixel 0 at 30°, 8 at 6° (each 0.4 of a view): need 4 → 4 agreeing wide ones pass,
+    # 4 agreeing narrow ones (1.6 views) do not; all 8 narrow ones agreeing (3.2) is all the evidence
+    # those sources can give, so it passes
+    ang = np.array([[30.0, 6.0, 6.0]] * 8)
+    agree = np.array([[k < 4, k < 4, True] for k in range(8)])
+    seen = np.ones((8, 3), bool)
+    assert visibility(trips(ang, agree, seen), conf)[0].tolist() == [True, False, True]
+    # the same 8 sources at 60°: beyond the seen angle they do not raise N2, so 2 agreeing suffice
+    ang = np.full((8, 2), 60.0)
+    agree = np.array([[k < 2, k < 1] for k in range(8)])
+    assert visibility(trips(ang, agree, np.ones((8, 2), bool)), conf)[0].tolist() == [True, False]
+    # only two narrow sources exist (3 photos 9° apart): both agreeing is all the evidence there is
+    ang = np.full((2, 2), 9.0)
+    agree = np.array([[True, True], [True, False]])
+    assert visibility(trips(ang, agree, np.ones((2, 2), bool)), conf)[0].tolist() == [True, False]
 
 
 def test_validated_depth_maps_are_the_kept_pixels_with_their_support(tmp_path):

@@ -148,6 +148,9 @@ class RoundTrip:
     sees: np.ndarray
     """bool: the point is in front of the source, inside its image and its depth range, and not
     hidden behind the source's own depth by more than the occlusion margin."""
+    angle: np.ndarray | None = None
+    """float32 degrees: the triangulation angle at the point between the rays to the reference and
+    the source centres (a small angle makes agreement weak evidence)."""
 
 
 def round_trip(P_ref: np.ndarray, u_ref: np.ndarray, v_ref: np.ndarray, K_ref: np.ndarray, src: Source,
@@ -178,4 +181,22 @@ def round_trip(P_ref: np.ndarray, u_ref: np.ndarray, v_ref: np.ndarray, K_ref: n
     good = (reproj < max_reproj_error) & (rel < max_depth_error)
     d_back = np.where(good, B[2], 0).astype(np.float32)
     footprint = z_src / np.float32(np.sqrt(abs(src.K[0, 0] * src.K[1, 1])))
-    return RoundTrip(good, d_back, reproj, rel, pixel, np.stack([us, vs]), footprint, sees)
+    return RoundTrip(good, d_back, reproj, rel, pixel, np.stack([us, vs]), footprint, sees,
+                     triangulation_angle(P_ref, R, t))
+
+
+def triangulation_angle(P_ref: np.ndarray, R: np.ndarray, t: np.ndarray) -> np.ndarray:
+    """(N,) float32 degrees: angle at the points P_ref (3, N) (reference frame) between the rays to
+    the reference centre (the origin) and to the source centre, for the pose ``src_from_ref`` (R, t).
+
+    Example:
+        >>> a = triangulation_angle(np.array([[0.], [0], [1]]), np.eye(3), np.array([-1., 0, 0]))
+        >>> round(float(a[0]), 1)
+        45.0
+    """
+    c = (-np.asarray(R, np.float64).T @ np.asarray(t, np.float64)).astype(np.float32)
+    a = -P_ref
+    b = c[:, None] - P_ref
+    with np.errstate(invalid="ignore", divide="ignore"):
+        cos = (a * b).sum(0) / np.sqrt((a * a).sum(0) * (b * b).sum(0))
+    return np.degrees(np.arccos(np.clip(np.nan_to_num(cos, nan=1.0), -1, 1))).astype(np.float32)

@@ -5,10 +5,16 @@ kept and which sources agree with each (their depths, colours and normals are av
 
 - ``fixed``: the paper's N2 — at least ``min_consistent_views`` sources agree, everywhere.
 - ``visibility`` (default): N2 follows how many sources *see* the point (in front, inside the image
-  and the depth range, not hidden behind the source's own depth): need =
-  clip(ceil(adaptive_share · seen), adaptive_min, adaptive_max). With the defaults (0.25, 2, 4):
-  eight or fewer sources that see it → 2 (a sparse ring), 9–12 → 3, 13 or more → 4 (the paper's N2).
-  A share of 0.4 (ten → 4, as the paper on DTU) measured lower F@2 on every orbit preset here.
+  and the depth range, not hidden behind the source's own depth, at a triangulation angle of at most
+  ``adaptive_seen_angle``): need = clip(ceil(adaptive_share · seen), adaptive_min, adaptive_max), and
+  each agreeing source counts min(1, angle / ``adaptive_angle``) of a view. With the defaults (0.4,
+  2, 4; 15°, 40°): five or fewer sources that see it → 2 (a sparse ring), 6–7 → 3, 8+ → 4 (the
+  paper's N2); a source 5° away from the reference (at the point) counts 1/3 of a view. At least
+  ``adaptive_min`` sources agree, and no pixel needs more support than its seen sources can give
+  (three photos 9° apart still fuse).
+  Measured (seed 951, 9 presets, held out): within −0.004..+0.002 F@2 of the best fixed N2 of each
+  preset; without the angles (share 0.25) facades lost 0.018 against N2 = 4, and a share of 0.4
+  without them lost 0.02–0.04 on every orbit preset (wide-angle sources see but do not confirm).
 - ``dynamic`` (D2HC-RMVSNet / Vis-MVSNet style): n agreeing sources suffice when they agree within
   n / adaptive_max of both thresholds, for some n in [adaptive_min, adaptive_max] — two views must
   agree tightly, four may agree loosely.
@@ -45,7 +51,7 @@ def needed_views(seen: np.ndarray, conf: FusionConfig) -> np.ndarray:
     Example:
         >>> needed_views(np.array([1, 3, 5, 6, 7, 9, 10, 20]), FusionConfig(adaptive_share=0.4)).tolist()
         [2, 2, 2, 3, 3, 4, 4, 4]
-        >>> needed_views(np.array([2, 8, 9, 12, 13]), FusionConfig()).tolist()
+        >>> needed_views(np.array([2, 8, 9, 12, 13]), FusionConfig(adaptive_share=0.25)).tolist()
         [2, 2, 3, 3, 4]
     """
     need = np.ceil(conf.adaptive_share * seen - 1e-6).astype(np.int64)
@@ -54,8 +60,28 @@ def needed_views(seen: np.ndarray, conf: FusionConfig) -> np.ndarray:
 
 def visibility(trips: list[RoundTrip], conf: FusionConfig) -> tuple[np.ndarray, np.ndarray]:
     agree = _good(trips)
-    seen = (np.stack([t.sees for t in trips]) | agree).sum(0)
-    return agree.sum(0) >= needed_views(seen, conf), agree
+    seen = seen_by(trips, agree, conf)
+    w = weights(trips, conf)
+    # a capture that offers only short baselines is not held to more evidence than it can give
+    need = np.minimum(needed_views(seen.sum(0), conf), (w * seen).sum(0))
+    keep = (agree.sum(0) >= conf.adaptive_min) & ((w * agree).sum(0) >= need - 1e-6)
+    return keep, agree
+
+
+def seen_by(trips: list[RoundTrip], agree: np.ndarray, conf: FusionConfig) -> np.ndarray:
+    """(S, N) bool: the sources that see each point (or agree), those beyond ``adaptive_seen_angle``
+    not counted (a source at a wide angle sees the point but is rarely able to confirm it)."""
+    sees = np.stack([t.sees for t in trips]) | agree
+    if conf.adaptive_seen_angle > 0 and trips[0].angle is not None:
+        sees &= np.stack([t.angle for t in trips]) <= conf.adaptive_seen_angle
+    return sees
+
+
+def weights(trips: list[RoundTrip], conf: FusionConfig) -> np.ndarray:
+    """(S, N) float: what each source's agreement counts, min(1, angle / adaptive_angle) (1 when 0)."""
+    if conf.adaptive_angle <= 0 or trips[0].angle is None:
+        return np.ones((len(trips), len(trips[0].good)))
+    return np.minimum(np.stack([t.angle for t in trips]) / conf.adaptive_angle, 1.0)
 
 
 def dynamic(trips: list[RoundTrip], conf: FusionConfig) -> tuple[np.ndarray, np.ndarray]:
