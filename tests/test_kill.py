@@ -66,14 +66,16 @@ def runs(scene, tmp_path_factory) -> tuple[Path, Path]:
     return root / "reference", root / "again"
 
 
-def _interrupt(scene: Path, out: Path, trigger, sig: int, during=None) -> tuple[int, str, str]:
-    """Start `run`, send ``sig`` once ``trigger()`` holds (``during(pid)`` first) → (exit code,
-    the stage it was in, stderr)."""
+def _interrupt(scene: Path, out: Path, trigger, sig: int, during=None,
+               delay: float = 0.0) -> tuple[int, str, str]:
+    """Start `run`, send ``sig`` ``delay`` s after ``trigger()`` holds (``during(pid)`` first) →
+    (exit code, the stage it was in, stderr)."""
     p = subprocess.Popen(_cmd(scene, out), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
                          text=True)
     try:
         while p.poll() is None and not trigger():
             time.sleep(0.002)
+        time.sleep(delay)
         if p.poll() is None:
             if during is not None:
                 during(p.pid)
@@ -146,30 +148,38 @@ def _points(out: Path) -> dict[str, tuple]:
     }
 
 
-@pytest.mark.parametrize("plan", [
-    ("selfsupervise", "depth-ctrl-c", "fuse"),
-    pytest.param(("sfm", "selfsupervise", "depth", "depth-ctrl-c", "fuse", "mesh"), marks=pytest.mark.slow),
-], ids=["three-stages", "every-stage"])
-def test_kill_9_then_rerun_gives_the_uninterrupted_cloud(scene, runs, tmp_path, capsys, plan) -> None:
-    """One fresh `run` per point of ``plan``, each resuming the last; then one to the end."""
+@pytest.mark.parametrize("plan, jitter", [
+    (("selfsupervise", "depth-ctrl-c", "fuse"), 0.0),
+    pytest.param(("sfm", "selfsupervise", "depth", "depth-ctrl-c", "fuse", "mesh"), 0.15,
+                 marks=pytest.mark.slow),
+], ids=["three-stages", "every-stage-jittered"])
+def test_kill_9_then_rerun_gives_the_uninterrupted_cloud(scene, runs, tmp_path, capsys, plan, jitter) -> None:
+    """One fresh `run` per point of ``plan``, each resuming the last (the signal up to ``jitter`` s
+    after its trigger, seeded); then one run to the end."""
+    import random
+
+    delays = random.Random(13).uniform
     reference = runs[0]
     out = tmp_path / "killed"
     points = [_points(out)[name] for name in plan]
     killed = []
     for i, (trigger, sig) in enumerate(points):
         during = _second_run_refused(scene, out) if plan[i] == "selfsupervise" else None
-        code, stage, err = _interrupt(scene, out, trigger, sig, during)
+        code, stage, err = _interrupt(scene, out, trigger, sig, during, delays(0, jitter))
         killed.append(stage)
         if sig == signal.SIGINT:
             assert code == 130, err[-2000:]
             last = err.strip().splitlines()[-1]
-            where = r"stage depth \(\d of 5 views done, stopped at view \d+\.png\)"
+            where = r"stage depth \(\d of 5 views done, stopped at view \d+\.png\)" if stage == "depth" \
+                else f"stage {stage}( \\(.+\\))?"  # (a jittered signal may land in the next stage)
             rest = "rerun the same command to continue where it stopped"
             assert re.fullmatch(f"interrupted in {where}: {rest}", last), last
         else:
             assert code == -signal.SIGKILL, (stage, err[-2000:])
-        assert (out / ".lock").exists() == (sig == signal.SIGKILL)  # SIGINT releases it
+        if stage != "start":  # (killed while importing: no lock taken yet)
+            assert (out / ".lock").exists() == (sig == signal.SIGKILL)  # SIGINT releases it
         _all_complete(out)  # (a killed writer's temporary file may stay: hidden, named .tmp)
+    print(f"interrupted in {killed}")
     assert len(set(killed)) >= min(len(plan) - 1, 4) and {"selfsupervise", "depth"} <= set(killed), killed
     _run(scene, out)
     np.testing.assert_allclose(_sorted_points(out / "fused.ply"), _sorted_points(reference / "fused.ply"),
