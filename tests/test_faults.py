@@ -136,6 +136,19 @@ def test_atomic_writer_on_a_full_disk_names_the_file_and_keeps_the_old_one(tmp_p
             raise PatchreconError("cannot write preview.png")
 
 
+def test_streamed_cloud_on_a_full_disk_names_the_ply_and_leaves_none(small_tmpfs) -> None:
+    from patchrecon.io.ply import PlyWriter
+
+    mnt, remount = small_tmpfs
+    remount(512 << 10)
+    pts = np.random.default_rng(0).random((20_000, 3))  # 20k points x 27 bytes: more than 512 KiB
+    with pytest.raises(PatchreconError, match=r"disk full writing .*fused\.ply: [\d.]+ (B|KiB) free"):
+        with PlyWriter(mnt / "fused.ply") as w:
+            for chunk in np.array_split(pts, 10):
+                w.append(chunk, normals=chunk, colors=chunk * 255)
+    assert list(mnt.iterdir()) == []
+
+
 # -- one run per folder -----------------------------------------------------------------------
 def test_second_holder_of_a_folder_stops_with_the_owners_pid(tmp_path: Path, capsys) -> None:
     out = tmp_path / "out"
