@@ -123,6 +123,11 @@ def compiled_everywhere(monkeypatch):
 
 
 def test_compiled_cost_volume_matches_eager(compiled_everywhere) -> None:
+    import os
+    import shutil
+
+    if not any(shutil.which(c) for c in (os.environ.get("CXX", "g++"), "g++", "clang++")):
+        pytest.skip("no C++ compiler for torch.compile: runs here take the eager fallback (tested below)")
     torch.manual_seed(2)
     model = build_model(ModelConfig(feature_channels=(8, 4, 4), num_depths=(8, 8, 4), reg_channels=4)).eval()
     args = _small_inputs()
