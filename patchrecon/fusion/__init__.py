@@ -221,6 +221,7 @@ def _thresholds(conf: FusionConfig) -> dict:
     rule = "fixed" if conf.min_consistent_views > 0 else conf.rule
     return {"rule": rule, "min_consistent_views": conf.min_consistent_views,
             "adaptive": [conf.adaptive_share, conf.adaptive_min, conf.adaptive_max],
+            "angles": [conf.adaptive_angle, conf.adaptive_seen_angle],
             "max_reproj_error": conf.max_reproj_error, "max_depth_error": conf.max_depth_error,
             "conf_threshold": conf.conf_threshold, "num_sources": conf.num_sources, "merge": conf.merge,
             "voxel_size": conf.voxel_size, "outliers": [conf.outlier_neighbors, conf.outlier_std]}
