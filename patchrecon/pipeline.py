@@ -7,11 +7,12 @@ workspace; this module only calls them in order, writes ``config.yaml`` first an
 from __future__ import annotations
 
 import time
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 from .config import PipelineConfig, dump_yaml
 from .errors import Interrupted, PatchreconError
+from .executor import Executor, open_executor
 from .log import console, logger, recorded_warnings
 from .utils import peak_rss_mb
 from .workspace import Workspace
@@ -33,6 +34,9 @@ class RunOptions:
     """Redo every stage instead of resuming."""
     report: bool = True
     """Write WS/report.html at the end (patchrecon.report; skipped with a warning without plotly)."""
+    executor: Executor | None = None
+    """An open executor for the stages to share; None: `run` opens one from ``conf.executor`` (a
+    private Ray instance then starts once, at the first stage that hands it work)."""
 
 
 STAGES = ("sfm", "views", "selfsupervise", "depth", "fuse", "mesh")
@@ -64,7 +68,8 @@ def _run(images: Path, out: Path, conf: PipelineConfig | None, opts: RunOptions 
     out.mkdir(parents=True, exist_ok=True)
     dump_yaml(conf, ws.config_yaml)
     t0 = time.perf_counter()
-    with recorded_warnings() as warnings:
+    with recorded_warnings() as warnings, open_executor(opts.executor or conf.executor) as ex:
+        opts = replace(opts, executor=ex)
         for stage in stages_for(opts):
             logger.info(f"── {stage}")
             run_stage(stage, conf, images, ws, opts)
@@ -161,19 +166,20 @@ def _views(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) 
 def _selfsupervise(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
     from . import selfsup
 
-    selfsup.main(conf, ws.root, overwrite=opts.overwrite, executor=conf.executor)
+    selfsup.main(conf, ws.root, overwrite=opts.overwrite, executor=opts.executor or conf.executor)
 
 
 def _depth(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
     from . import depth
 
-    depth.main(conf.depth, conf.model, ws.root, overwrite=opts.overwrite, executor=conf.executor)
+    depth.main(conf.depth, conf.model, ws.root, overwrite=opts.overwrite,
+               executor=opts.executor or conf.executor)
 
 
 def _fuse(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
     from . import fusion
 
-    fusion.main(conf.fusion, ws.root, overwrite=opts.overwrite, executor=conf.executor)
+    fusion.main(conf.fusion, ws.root, overwrite=opts.overwrite, executor=opts.executor or conf.executor)
 
 
 def _mesh(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
