@@ -151,7 +151,7 @@ def ray_cluster():
                 p.terminate()
             except psutil.NoSuchProcess:
                 pass
-        _, alive = psutil.wait_procs(procs, timeout=15)
+        _, alive = psutil.wait_procs(procs, timeout=5)
         for p in alive:
             p.kill()
         psutil.wait_procs(alive, timeout=10)
