@@ -273,3 +273,22 @@ def test_selfsupervise_on_ray_train_is_data_parallel_with_the_same_curve(ray_clu
     assert ranks[0][0] == pytest.approx(one[0], rel=1e-6)  # same weights, same first sample
     for curve in [one, *ranks]:
         assert len(curve) == 16 and np.mean(curve[8:]) < np.mean(curve[:8]), curve
+
+
+@needs_ray
+@pytest.mark.slow
+def test_run_hands_selfsupervise_depth_and_fuse_to_one_ray_connection(ray_cluster, tmp_path):
+    from patchrecon.pipeline import RunOptions, run
+    from patchrecon.synthetic import generate
+    from tests.test_train import tiny_conf
+
+    address, _ = ray_cluster
+    src = generate("rich", tmp_path / "syn", seed=5, num_views=5, width=160, height=128)
+    conf = tiny_conf()
+    sc = conf.selfsup
+    sc.weights, sc.steps, sc.height, sc.width, sc.max_image_size = "none", 3, 64, 64, 0
+    conf.depth.num_views, conf.executor = 3, _ray(address, num_workers=2)
+    ws = run(src / "images", tmp_path / "out", conf, RunOptions(cameras=src / "gt_colmap", report=False))
+    summary = ws.read_summary()
+    assert [summary[s]["executor"] for s in ("selfsupervise", "depth", "fuse")] == ["ray"] * 3
+    assert summary["selfsupervise"]["workers"] == 2 and summary["depth"]["computed"] == 5  # (a random net)
