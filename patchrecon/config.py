@@ -295,20 +295,21 @@ class FusionConfig:
     rule: str = "visibility"
     """Per-pixel N2 when ``min_consistent_views`` is 0: 'visibility' (N2 from the sources that see the
     point), 'dynamic' (fewer views within tighter thresholds) or 'fixed'."""
-    adaptive_share: float = 0.4
+    adaptive_share: float = 0.3
     """Visibility rule: share of the sources that see a point (within ``adaptive_seen_angle``) that
-    must agree: ≤ 5 → 2, 6–7 → 3, 8+ → 4. Tuned on 9 synthetic presets (seed 11, 12 views) together
-    with the two angles below; held out (seed 951) within −0.004..+0.002 F@2 of the best fixed N2 on
-    every preset, at or above it on 7 of 9 (pipelines/fusion_study.py; the angle-free rule at 0.25:
-    −0.018..−0.002)."""
+    must agree: ≤ 6 → 2, 7–10 → 3, 11+ → 4. Chosen on 9 synthetic presets (seed 11, 12 views) and
+    three real scenes; held out (seed 951) ≥ the previous 0.25-without-angles rule on every preset
+    (orbits at the best fixed N2, facades 0.013–0.014 below N2 = 4; 0.4 closes half of that but
+    costs Sceaux 0.03 of its ground coverage) — pipelines/fusion_study.py."""
     adaptive_min: int = 2
     """Fewest agreeing sources the adaptive rules accept."""
     adaptive_max: int = 4
     """Most agreeing sources the adaptive rules ask for (the paper's N2)."""
-    adaptive_angle: float = 15.0
+    adaptive_angle: float = 0.0
     """Visibility rule: a source that agrees at a triangulation angle below this (degrees) counts as
-    angle / adaptive_angle of a view — a small baseline confirms a wrong depth too (frontal captures,
-    facades: +0.02 F@2); 0 = every agreeing source counts 1."""
+    angle / adaptive_angle of a view (a short baseline confirms a wrong depth too); 0 = every source
+    counts 1 (default). 15 gained 0.01–0.02 F@2 on the synthetic facades but cost the Sceaux photos
+    (a real facade shot at short baselines) 81 % of their points and 0.16 of their ground coverage."""
     adaptive_seen_angle: float = 40.0
     """Visibility rule: sources that see the point at a triangulation angle above this (degrees) are
     not counted as seeing it — they rarely confirm it (foreshortening), so on an orbit they would

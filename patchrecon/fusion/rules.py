@@ -6,15 +6,16 @@ kept and which sources agree with each (their depths, colours and normals are av
 - ``fixed``: the paper's N2 — at least ``min_consistent_views`` sources agree, everywhere.
 - ``visibility`` (default): N2 follows how many sources *see* the point (in front, inside the image
   and the depth range, not hidden behind the source's own depth, at a triangulation angle of at most
-  ``adaptive_seen_angle``): need = clip(ceil(adaptive_share · seen), adaptive_min, adaptive_max), and
-  each agreeing source counts min(1, angle / ``adaptive_angle``) of a view. With the defaults (0.4,
-  2, 4; 15°, 40°): five or fewer sources that see it → 2 (a sparse ring), 6–7 → 3, 8+ → 4 (the
-  paper's N2); a source 5° away from the reference (at the point) counts 1/3 of a view. At least
-  ``adaptive_min`` sources agree, and no pixel needs more support than its seen sources can give
-  (three photos 9° apart still fuse).
-  Measured (seed 951, 9 presets, held out): within −0.004..+0.002 F@2 of the best fixed N2 of each
-  preset; without the angles (share 0.25) facades lost 0.018 against N2 = 4, and a share of 0.4
-  without them lost 0.02–0.04 on every orbit preset (wide-angle sources see but do not confirm).
+  ``adaptive_seen_angle``): need = clip(ceil(adaptive_share · seen), adaptive_min, adaptive_max).
+  With the defaults (0.3, 2, 4; 40°): six or fewer sources that see it → 2 (a sparse ring), 7–10 → 3,
+  11+ → 4 (the paper's N2). Sources at wider angles see the point but rarely confirm it
+  (foreshortening): counting them raised N2 on orbits for nothing. Optionally (``adaptive_angle``)
+  each agreeing source counts min(1, angle / adaptive_angle) of a view; at least ``adaptive_min``
+  sources agree, and no pixel needs more support than its seen sources can give.
+  Measured held out (seed 951, 9 synthetic presets): F@2 at the best fixed N2 on the orbit presets,
+  0.013–0.014 below N2 = 4 on the facades (the rule without the seen angle at 0.25: 0.016–0.018);
+  real scenes, default run's depth maps: templeSR 115k → 120k points (inside the silhouettes 0.795 →
+  0.801), dinoSR 22k → 43k (0.708 → 0.794), Sceaux 1.39M → 1.50M (ground coverage 0.414 → 0.409).
 - ``dynamic`` (D2HC-RMVSNet / Vis-MVSNet style): n agreeing sources suffice when they agree within
   n / adaptive_max of both thresholds, for some n in [adaptive_min, adaptive_max] — two views must
   agree tightly, four may agree loosely.
