@@ -80,6 +80,7 @@ def _interrupt(scene: Path, out: Path, trigger, sig: int, during=None,
             if during is not None:
                 during(p.pid)
             p.send_signal(sig)
+            _SENT.append(sig)
         _, err = p.communicate(timeout=TIMEOUT)
     finally:
         if p.poll() is None:
@@ -87,6 +88,31 @@ def _interrupt(scene: Path, out: Path, trigger, sig: int, during=None,
             p.wait()
     stages = re.findall(r"── (\w+)", err)
     return p.returncode, stages[-1] if stages else "start", err
+
+
+_SENT: list[int] = []
+"""Signals sent so far (a run that ended before its trigger was seen got none)."""
+
+
+def _interrupt_sent(scene: Path, out: Path, trigger, sig: int, during=None, delay: float = 0.0,
+                    tries: int = 3) -> tuple[int, str, str]:
+    """``_interrupt``, tried again from the same workspace when the run ended before the test saw
+    its trigger (the poller starved on a loaded machine: a race of the harness, not of `run`)."""
+    import shutil
+
+    backup = out.with_name(out.name + "-before")
+    for attempt in range(tries):
+        shutil.rmtree(backup, ignore_errors=True)
+        if out.exists():
+            shutil.copytree(out, backup, symlinks=True)
+        sent = len(_SENT)
+        result = _interrupt(scene, out, trigger, sig, during, delay)
+        if len(_SENT) > sent or attempt == tries - 1:
+            return result
+        shutil.rmtree(out)
+        if backup.exists():
+            backup.rename(out)
+    return result
 
 
 def _exists(path: Path):
@@ -165,7 +191,7 @@ def test_kill_9_then_rerun_gives_the_uninterrupted_cloud(scene, runs, tmp_path, 
     killed = []
     for i, (trigger, sig) in enumerate(points):
         during = _second_run_refused(scene, out) if plan[i] == "selfsupervise" else None
-        code, stage, err = _interrupt(scene, out, trigger, sig, during, delays(0, jitter))
+        code, stage, err = _interrupt_sent(scene, out, trigger, sig, during, delays(0, jitter))
         killed.append(stage)
         if sig == signal.SIGINT:
             assert code == 130, err[-2000:]
