@@ -71,7 +71,7 @@ def _interrupt(scene: Path, out: Path, trigger, sig: int, during=None,
     """Start `run`, send ``sig`` ``delay`` s after ``trigger()`` holds (``during(pid)`` first) →
     (exit code, the stage it was in, stderr)."""
     p = subprocess.Popen(_cmd(scene, out), env=ENV, stdout=subprocess.DEVNULL, stderr=subprocess.PIPE,
-                         text=True)
+                         text=True, preexec_fn=_default_sigint)
     try:
         while p.poll() is None and not trigger():
             time.sleep(0.002)
@@ -80,7 +80,6 @@ def _interrupt(scene: Path, out: Path, trigger, sig: int, during=None,
             if during is not None:
                 during(p.pid)
             p.send_signal(sig)
-            _SENT.append(sig)
         _, err = p.communicate(timeout=TIMEOUT)
     finally:
         if p.poll() is None:
@@ -90,29 +89,11 @@ def _interrupt(scene: Path, out: Path, trigger, sig: int, during=None,
     return p.returncode, stages[-1] if stages else "start", err
 
 
-_SENT: list[int] = []
-"""Signals sent so far (a run that ended before its trigger was seen got none)."""
-
-
-def _interrupt_sent(scene: Path, out: Path, trigger, sig: int, during=None, delay: float = 0.0,
-                    tries: int = 3) -> tuple[int, str, str]:
-    """``_interrupt``, tried again from the same workspace when the run ended before the test saw
-    its trigger (the poller starved on a loaded machine: a race of the harness, not of `run`)."""
-    import shutil
-
-    backup = out.with_name(out.name + "-before")
-    for attempt in range(tries):
-        shutil.rmtree(backup, ignore_errors=True)
-        if out.exists():
-            shutil.copytree(out, backup, symlinks=True)
-        sent = len(_SENT)
-        result = _interrupt(scene, out, trigger, sig, during, delay)
-        if len(_SENT) > sent or attempt == tries - 1:
-            return result
-        shutil.rmtree(out)
-        if backup.exists():
-            backup.rename(out)
-    return result
+def _default_sigint() -> None:
+    """In the child: Ctrl-C's default action. A suite started as a background job of a shell
+    (`make test &`, a CI runner) has SIGINT ignored, the child would inherit that and Python would
+    then never raise KeyboardInterrupt (seen: `run` ran to the end and exited 0)."""
+    signal.signal(signal.SIGINT, signal.SIG_DFL)
 
 
 def _exists(path: Path):
@@ -191,7 +172,7 @@ def test_kill_9_then_rerun_gives_the_uninterrupted_cloud(scene, runs, tmp_path, 
     killed = []
     for i, (trigger, sig) in enumerate(points):
         during = _second_run_refused(scene, out) if plan[i] == "selfsupervise" else None
-        code, stage, err = _interrupt_sent(scene, out, trigger, sig, during, delays(0, jitter))
+        code, stage, err = _interrupt(scene, out, trigger, sig, during, delays(0, jitter))
         killed.append(stage)
         if sig == signal.SIGINT:
             assert code == 130, err[-2000:]
