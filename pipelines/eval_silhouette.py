@@ -23,7 +23,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from patchrecon.evaluation.masks import Camera, _project, visual_hull_share  # noqa: E402
+from patchrecon.evaluation.masks import Camera, project_pixels, visual_hull_share  # noqa: E402
 from patchrecon.io.ply import read_ply  # noqa: E402
 from patchrecon.scene import Scene  # noqa: E402
 from patchrecon.workspace import Workspace  # noqa: E402
@@ -51,7 +51,7 @@ def per_photo_inside(points: np.ndarray, cams: list[Camera], masks: list[np.ndar
     kernel = np.ones((2 * dilate + 1, 2 * dilate + 1), np.uint8)
     for cam, mask in zip(cams, masks, strict=True):
         m = cv2.dilate(mask.astype(np.uint8), kernel) > 0 if dilate else mask
-        inside, row, col = _project(points, cam, *m.shape)
+        inside, row, col, _ = project_pixels(points, cam, *m.shape)
         idx = np.flatnonzero(inside)
         if len(idx):
             shares.append(float(m[row[idx].astype(int), col[idx].astype(int)].mean()))

@@ -265,7 +265,8 @@ def test_visibility_rule_needs_a_share_of_the_views_that_see_the_point():
     keep, agree = visibility(trips([10, 10, 5, 5, 2, 7, 7], [4, 3, 2, 1, 2, 3, 2]), conf)
     assert keep.tolist() == [True, False, True, False, True, True, False]
     assert agree.sum(0).tolist() == [4, 3, 2, 1, 2, 3, 2]
-    keep, _ = visibility(trips([10, 10, 8, 9], [3, 2, 2, 2]), FusionConfig(adaptive_share=0.25))  # 10 → 3, 8 → 2
+    # share 0.25: 10 seen → 3, 8 → 2, 9 → 3
+    keep, _ = visibility(trips([10, 10, 8, 9], [3, 2, 2, 2]), FusionConfig(adaptive_share=0.25))
     assert keep.tolist() == [True, False, True, False]
     # dynamic: 2 views at 0.2 px pass (within 2/4 of 1 px); 2 views at 0.7 px do not, 4 do
     t = trips([10] * 3, [2, 2, 4])

@@ -28,7 +28,10 @@ class Camera:
     height: int
 
 
-def _project(points: np.ndarray, cam: Camera, height: int, width: int) -> tuple[np.ndarray, ...]:
+def project_pixels(points: np.ndarray, cam, height: int, width: int) -> tuple[np.ndarray, ...]:
+    """World points (N, 3) into a camera's image at (height, width) → (inside (N,) bool, row (N,),
+    col (N,) rounded pixel indices as float, z (N,) camera depth). ``cam`` has K (at cam.width ×
+    cam.height), cam_from_world (3, 4), width, height (a Camera, a report ViewEntry, a scene View)."""
     K = scale_K(cam.K, width / cam.width, height / cam.height)
     X = (cam.cam_from_world[:, :3] @ points.T).T + cam.cam_from_world[:, 3]
     z = X[:, 2]
@@ -37,7 +40,7 @@ def _project(points: np.ndarray, cam: Camera, height: int, width: int) -> tuple[
         v = K[1, 1] * X[:, 1] / z + K[1, 2]
     col, row = np.rint(u), np.rint(v)
     inside = (z > 0) & (col >= 0) & (col < width) & (row >= 0) & (row < height)
-    return inside, row, col
+    return inside, row, col, z
 
 
 def _dilate(mask: np.ndarray, pixels: int) -> np.ndarray:
@@ -66,7 +69,7 @@ def visual_hull_share(points: np.ndarray, cameras: list[Camera], masks: list[np.
     per_view = {}
     for cam, mask in zip(cameras, masks, strict=True):
         mask = _dilate(np.asarray(mask, dtype=bool), dilate)
-        inside, row, col = _project(points, cam, *mask.shape)
+        inside, row, col, _ = project_pixels(points, cam, *mask.shape)
         idx = np.flatnonzero(inside)
         fg = mask[row[idx].astype(np.int64), col[idx].astype(np.int64)]
         outside[idx[~fg]] = True

@@ -18,9 +18,9 @@ from pathlib import Path
 import cv2
 import numpy as np
 
+from ..evaluation.masks import project_pixels
 from ..io.pfm import read_pfm
 from ..log import logger
-from ..scene import scale_K
 from .collect import ViewEntry
 from .config import ReportConfig
 
@@ -76,18 +76,11 @@ def grey_conf(conf: np.ndarray) -> np.ndarray:
 def kept_mask(view: ViewEntry, depth: np.ndarray, xyz: np.ndarray, rel_error: float) -> np.ndarray:
     """(h, w) bool: pixels of ``depth`` (the view's map, any resolution) on which a point of ``xyz``
     (N, 3, world) projects within ``rel_error`` of the map's depth."""
-    h, w = depth.shape
-    K = scale_K(view.K, w / view.width, h / view.height)
-    cam = xyz @ view.cam_from_world[:, :3].T + view.cam_from_world[:, 3]
-    z = cam[:, 2]
-    front = z > 1e-9
-    uv = (cam[front] @ K.T)[:, :2] / z[front, None]
-    u, v = np.rint(uv[:, 0]).astype(np.int64), np.rint(uv[:, 1]).astype(np.int64)
-    inside = (u >= 0) & (u < w) & (v >= 0) & (v < h)
-    u, v, zf = u[inside], v[inside], z[front][inside]
+    inside, row, col, z = project_pixels(xyz, view, *depth.shape)
+    v, u, zf = row[inside].astype(np.int64), col[inside].astype(np.int64), z[inside]
     d = depth[v, u]
     hit = (d > 0) & (np.abs(zf - d) <= rel_error * d)
-    mask = np.zeros((h, w), bool)
+    mask = np.zeros(depth.shape, bool)
     mask[v[hit], u[hit]] = True
     return mask
 

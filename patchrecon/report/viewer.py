@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from ..errors import PatchreconError
+from ..normals import backproject
 from ..scene import scale_K
 from .collect import Contents, ViewEntry, collect
 from .config import ReportConfig
@@ -80,8 +81,7 @@ def depth_points(view: ViewEntry, depth: np.ndarray, photo: np.ndarray | None,
     d = cv2.resize(depth, (w, h), interpolation=cv2.INTER_NEAREST)  # no blend with invalid zeros
     K = scale_K(view.K, w / view.width, h / view.height)
     v, u = np.nonzero(d > 0)
-    z = d[v, u].astype(np.float64)
-    cam = np.stack([(u - K[0, 2]) / K[0, 0] * z, (v - K[1, 2]) / K[1, 1] * z, z], 1)
+    cam = backproject(d, K)[v, u].astype(np.float64)
     R, t = view.cam_from_world[:, :3], view.cam_from_world[:, 3]
     world = (cam - t) @ R
     if photo is None:
