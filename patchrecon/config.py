@@ -171,6 +171,10 @@ class LossConfig:
     steps from random init): 510 (DTU's range in mm, the paper's units) collapses the network to a
     constant depth (0.02); 20 → 0.06 at step 100; 2 → 0.39; no smoothness → 0.43. At 2 the term
     decides only where the photometric gradient is flat (weak texture)."""
+    smooth_norm: str = "range"
+    """How smoothness normalises depth: 'range' (depth · ``smooth_depth_scale`` / (depth_max − depth_min))
+    or 'mean' (depth / its per-sample mean, as monocular self-supervision does: the same in any unit
+    and at any distance, ``smooth_depth_scale`` unused)."""
     w_pseudo: float = 1.0
     """λ6: robust regression on pseudo-labels (fusion-confirmed depths and SfM points, ``losses/pseudo.py``)
     for samples that carry them (``selfsup.pseudo_rounds`` > 0); 0 switches it off."""
@@ -217,6 +221,9 @@ class TrainConfig:
     """How MVSNet cam.txt depth lines read: 'auto' (detected), 'mvsnet' (MIN INTERVAL) or 'patchmatchnet'."""
     init_weights: str = ""
     """Start from this checkpoint's weights (fine-tuning, curricula); empty: random init."""
+    pseudo_labels: bool = False
+    """Train on the pseudo-labels found in each training workspace (``WS/pseudo/``, written by a teacher
+    network with ``patchrecon.pseudo``; the term is ``loss.w_pseudo``): teacher → student pretraining."""
 
 
 @dataclass

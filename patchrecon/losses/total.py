@@ -75,6 +75,8 @@ class UnsupervisedLoss(nn.Module):
         self.m = conf.patch_size if conf.photometric == "patch" else 1
         if conf.photometric not in ("patch", "pixel"):
             raise ValueError(f"loss.photometric must be 'patch' or 'pixel', not {conf.photometric!r}")
+        if conf.smooth_norm not in ("range", "mean"):
+            raise ValueError(f"loss.smooth_norm must be 'range' or 'mean', not {conf.smooth_norm!r}")
 
     def stage_weights(self, n: int) -> list[float]:
         """μ for n stages (coarse→fine): the last n of ``stage_weights``."""
@@ -157,6 +159,8 @@ class UnsupervisedLoss(nn.Module):
 
     def smooth_depth(self, depth: torch.Tensor, sample: dict) -> torch.Tensor:
         """Depth in the units the smoothness weight was tuned in (see ``LossConfig.smooth_depth_scale``)."""
+        if self.conf.smooth_norm == "mean":
+            return depth / depth.mean(dim=(-2, -1), keepdim=True).clamp_min(1e-12)
         s = self.conf.smooth_depth_scale
         if s <= 0:
             return depth
