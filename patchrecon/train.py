@@ -349,7 +349,7 @@ def train(conf: PipelineConfig, data: list[Path], out: Path, resume: bool = Fals
         logger.info(f"nothing to resume in {out}: starting a new run")
     tc = conf.train
     dataset = build_dataset(data, tc.num_sources, tc.height, tc.width, tc.max_image_size, tc.seed,
-                            cam_format=tc.cam_format)
+                            cam_format=tc.cam_format, pseudo_labels=tc.pseudo_labels)
     steps = StepBatches(dataset, tc.batch_size, tc.seed)
     total = tc.epochs * steps.steps_per_epoch
     total = min(total, tc.max_steps) if tc.max_steps > 0 else total

@@ -59,21 +59,25 @@ def synthetic_scenes(root: Path, views: int, width: int, height: int) -> list[Pa
     """Generate (once) one scene per (preset, seed) into root/syn_<preset>_<seed>, then make it a
     workspace like a user's (root/ws_<preset>_<seed>: its GT cameras + sparse points → views), so
     training sees depth ranges from sparse points, not the generator's exact GT depth ranges."""
+    return [synthetic_workspace(root, preset, seed, views, width, height)[1]
+            for preset in TRAIN_PRESETS for seed in TRAIN_SEEDS]
+
+
+def synthetic_workspace(root: Path, preset: str, seed: int, views: int, width: int, height: int
+                        ) -> tuple[Path, Path]:
+    """(scene root/syn_<preset>_<seed>, workspace root/ws_<preset>_<seed>), each made once."""
     from patchrecon import sfm
     from patchrecon import views as views_stage
     from patchrecon.config import SfMConfig, ViewsConfig
     from patchrecon.synthetic import generate
 
-    out = []
-    for preset in TRAIN_PRESETS:
-        for seed in TRAIN_SEEDS:
-            scene = generate(preset, root / f"syn_{preset}_{seed}", seed=seed, num_views=views,
-                             width=width, height=height)
-            ws = root / f"ws_{preset}_{seed}"
-            sfm.main(SfMConfig(), scene / "images", ws, sparse=scene / "gt_colmap")
-            views_stage.main(ViewsConfig(), ws)
-            out.append(ws)
-    return out
+    scene = generate(preset, root / f"syn_{preset}_{seed}", seed=seed, num_views=views, width=width,
+                     height=height)
+    ws = root / f"ws_{preset}_{seed}"
+    if not (ws / "scene.json").exists():
+        sfm.main(SfMConfig(), scene / "images", ws, sparse=scene / "gt_colmap")
+        views_stage.main(ViewsConfig(), ws)
+    return scene, ws
 
 
 def real_scenes(root: Path, max_image_size: int) -> list[Path]:
@@ -94,14 +98,41 @@ def real_scenes(root: Path, max_image_size: int) -> list[Path]:
     return out
 
 
-def train_config(device: str, minutes: float, epochs: int) -> PipelineConfig:
+def train_config(device: str, minutes: float, epochs: int, extra: list[str] | None = None) -> PipelineConfig:
+    """The recipe (TRAIN_SET) with ``extra`` ``key=value`` overrides on top (ablations, fine-tuning)."""
     from patchrecon.cli.app import build_config
 
-    conf = build_config("default", None, TRAIN_SET)
+    conf = build_config("default", None, TRAIN_SET + list(extra or []))
     replace_path(conf, "train.device", device)
     replace_path(conf, "train.max_minutes", float(minutes))
     replace_path(conf, "train.epochs", int(epochs))
     return conf
+
+
+def label_scenes(conf: PipelineConfig, data: list[Path], teacher: str) -> dict:
+    """Teacher → student: pseudo-labels of every training workspace by the ``teacher`` network
+    (``patchrecon.pseudo.make_labels`` at the training image size; a finished pass is reused).
+    Returns the per-scene label summaries."""
+    import dataclasses
+
+    from patchrecon.pseudo import make_labels
+    from patchrecon.runtime import load_weights, setup_device
+    from patchrecon.workspace import Workspace
+
+    device = setup_device(conf.train.device, conf.train.num_threads)
+    w = load_weights(teacher, conf.model)
+    model = w.model.to(device).eval()
+    lconf = dataclasses.replace(conf, selfsup=dataclasses.replace(conf.selfsup,
+                                                                  max_image_size=conf.train.max_image_size))
+    sc = lconf.selfsup
+    key = {"round": 1, "start_weights": w.source, "step": 0,
+           "settings": [sc.max_image_size, sc.pseudo_min_views, sc.pseudo_max_depth_error, sc.pseudo_sfm,
+                        lconf.depth.num_views]}
+    out = {}
+    for ws in data:
+        _, summary = make_labels(lconf, Workspace(ws), model, device, key)
+        out[ws.name] = summary
+    return out
 
 
 def export(run: Path, target: Path = DEFAULT_OUT) -> Path:
@@ -210,21 +241,35 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--export-only", action="store_true")
     p.add_argument("--no-export", action="store_true")
     p.add_argument("--card", type=Path, default=None, help="write MODEL_CARD.md with this eval.md")
+    p.add_argument("--data", type=Path, default=None, help="training scenes folder (default OUT/data; "
+                   "share one between runs of an ablation)")
+    p.add_argument("--init", default="", help="start from these weights ('default', a path; empty: random)")
+    p.add_argument("--teacher", default="", help="label the training scenes with this network and train "
+                   "on its pseudo-labels too (teacher → student; 'default' or a checkpoint path)")
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="config override on top of the recipe (repeatable)")
     args = p.parse_args(argv)
     setup_logging(False)
     if not args.export_only:
         from patchrecon.train import train
 
         t0 = time.time()
-        data = synthetic_scenes(args.out / "data", args.views, args.width, args.height)
+        root = args.data or args.out / "data"
+        data = synthetic_scenes(root, args.views, args.width, args.height)
         if not args.no_real:
-            data += real_scenes(args.out / "data", args.real_max_size)
-        conf = train_config(args.device, args.minutes, args.epochs)
+            data += real_scenes(root, args.real_max_size)
+        extra = list(args.sets)
+        if args.init:
+            extra.append(f"train.init_weights={resolve_weights(args.init)}")
+        if args.teacher:
+            extra.append("train.pseudo_labels=true")
+        conf = train_config(args.device, args.minutes, args.epochs, extra)
+        labels = label_scenes(conf, data, resolve_weights(args.teacher)) if args.teacher else {}
         args.out.mkdir(parents=True, exist_ok=True)
         record = {"command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
                   "data": [p.name for p in data], "machine": machine(args.device),
-                  "train_set": TRAIN_SET, "data_seconds": round(time.time() - t0, 1),
-                  "config": to_dict(conf)}
+                  "train_set": TRAIN_SET + extra, "data_seconds": round(time.time() - t0, 1),
+                  "teacher": args.teacher, "labels": labels, "config": to_dict(conf)}
         (args.out / "pretrain.json").write_text(json.dumps(record, indent=2))
         train(conf, data, args.out, resume=True)
     if not args.no_export:
@@ -232,6 +277,13 @@ def main(argv: list[str] | None = None) -> int:
     if args.card is not None or args.export_only:
         write_card(DEFAULT_OUT, args.card)
     return 0
+
+
+def resolve_weights(spec: str) -> str:
+    """'default' → the shipped checkpoint's path (so the run's record names a file), else ``spec``."""
+    from patchrecon.runtime import DEFAULT_WEIGHTS
+
+    return str(DEFAULT_WEIGHTS) if spec == "default" else spec
 
 
 def machine(device: str) -> str:

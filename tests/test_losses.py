@@ -281,3 +281,24 @@ def test_single_scale_backbone_uses_its_native_stage():
     assert {k.split("/")[0] for k in terms if "/" in k} == {"stage0"}
     assert loss.item() == pytest.approx(sum(crit.weight(n) * terms[f"stage0/{n}"].item()
                                             for n in ("photo", "ssim", "smooth")), rel=1e-5)
+
+
+def test_mean_normalised_smoothness_is_unit_free():
+    """loss.smooth_norm='mean': the same depth in mm or m (×1000) or seen farther away costs the same;
+    'range' depends on the depth range given with the sample."""
+    from patchrecon.config import LossConfig
+    from patchrecon.losses.smooth import smooth_loss
+    from patchrecon.losses.total import UnsupervisedLoss
+
+    torch.manual_seed(0)
+    depth = 2.0 + torch.rand(1, 32, 32)
+    image = torch.rand(1, 3, 32, 32)
+    sample = {"depth_min": torch.tensor([1.0]), "depth_max": torch.tensor([4.0])}
+    crit = UnsupervisedLoss(LossConfig(smooth_norm="mean", w_feature=0.0))
+    a = smooth_loss(crit.smooth_depth(depth, sample), image)
+    b = smooth_loss(crit.smooth_depth(depth * 1000, sample), image)
+    assert a > 0.01 and torch.allclose(a, b, rtol=1e-5)
+    rng = UnsupervisedLoss(LossConfig(smooth_norm="range", w_feature=0.0))
+    assert smooth_loss(rng.smooth_depth(depth * 1000, sample), image) > 100 * a
+    with pytest.raises(ValueError, match="smooth_norm"):
+        UnsupervisedLoss(LossConfig(smooth_norm="median", w_feature=0.0))

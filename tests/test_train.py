@@ -215,3 +215,36 @@ def test_loader_workers_give_the_same_batches(scene: Path) -> None:
     assert [x["step"] for x in b] == [1, 2, 3, 4]
     for x, y in zip(a, b, strict=True):
         assert torch.equal(x["images"], y["images"]) and torch.equal(x["K"], y["K"])
+
+
+def _label_scene(root: Path) -> None:
+    """Pseudo-labels (a constant depth, full weight) for every view of the scene, as a teacher writes them."""
+    import json
+
+    import numpy as np
+
+    from patchrecon.pseudo import FUSED, write_labels
+    from patchrecon.scene import Scene
+
+    scene = Scene.from_json(root / "scene.json")
+    for v in scene.views:
+        d = np.full((64, 64), 0.5 * (v.depth_min + v.depth_max), np.float32)
+        write_labels(root / "pseudo" / f"{v.stem}.npz", d, np.ones_like(d), np.full(d.shape, FUSED, np.uint8))
+    (root / "pseudo" / "labels.json").write_text(json.dumps({"round": 1}))
+
+
+def test_training_on_a_teachers_pseudo_labels(scene: Path, tmp_path: Path) -> None:
+    """train.pseudo_labels: every sample of a labelled workspace carries its labels and the pseudo term
+    is trained; without any labelled workspace the run stops with one line."""
+    import shutil
+
+    ws = tmp_path / "plane"
+    shutil.copytree(scene, ws)
+    with pytest.raises(PatchreconError, match="no training workspace has pseudo-labels"):
+        tr.train(tiny_conf(max_steps=1, pseudo_labels=True), [ws], tmp_path / "none")
+    _label_scene(ws)
+    tr.train(tiny_conf(max_steps=2, pseudo_labels=True), [ws], tmp_path / "run")
+    rows = _log(tmp_path / "run")
+    assert len(rows) == 2 and all(float(r["pseudo"]) > 0 for r in rows)
+    tr.train(tiny_conf(max_steps=1), [ws], tmp_path / "plain")
+    assert "pseudo" not in _log(tmp_path / "plain")[0] or _log(tmp_path / "plain")[0]["pseudo"] in ("", "nan")

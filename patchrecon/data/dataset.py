@@ -255,8 +255,30 @@ class MVSDataset(torch.utils.data.Dataset):
 
 def build_dataset(paths: list[Path], num_sources: int = 4, height: int = 256, width: int = 320,
                   max_image_size: int = 640, seed: int = 0, random: bool = True,
-                  cam_format: str = "auto") -> MVSDataset:
-    """``MVSDataset`` over every scene found under ``paths`` (see ``find_scenes``)."""
+                  cam_format: str = "auto", pseudo_labels: bool = False) -> MVSDataset:
+    """``MVSDataset`` over every scene found under ``paths`` (see ``find_scenes``); with
+    ``pseudo_labels`` every sample carries the labels of its workspace (``workspace_labels``)."""
     scenes = find_scenes(paths, cam_format)
     logger.info(f"training data: {len(scenes)} scene(s), {sum(len(s) for s in scenes)} views")
-    return MVSDataset(scenes, num_sources, height, width, max_image_size, seed, random)
+    pseudo = workspace_labels(paths, scenes) if pseudo_labels else None
+    return MVSDataset(scenes, num_sources, height, width, max_image_size, seed, random, pseudo=pseudo)
+
+
+def workspace_labels(paths: list[Path], scenes: list[SceneData]) -> dict[tuple[int, int], Path]:
+    """(scene index, view index) → ``WS/pseudo/<stem>.npz`` for every workspace among ``paths`` whose
+    labelling pass finished (``pseudo/labels.json``); a scene without labels trains without the term."""
+    roots = {Path(p).name: Path(p) for p in paths if (Path(p) / "pseudo" / "labels.json").exists()}
+    out = {}
+    for si, scene in enumerate(scenes):
+        root = roots.get(scene.name)
+        for vi, view in enumerate(scene.views if root is not None else []):
+            f = root / "pseudo" / f"{view.stem}.npz"
+            if f.exists():
+                out[(si, vi)] = f
+    n = len({si for si, _ in out})
+    logger.info(f"pseudo-labels: {len(out)} views of {n} of {len(scenes)} scene(s)")
+    if not out:
+        raise PatchreconError("train.pseudo_labels is set but no training workspace has pseudo-labels "
+                              "(WS/pseudo/labels.json): label them with a teacher first "
+                              "(pipelines/pretrain.py --teacher)")
+    return out

@@ -1,0 +1,156 @@
+"""Held-out depth quality of checkpoints: the depth stage alone (no adaptation, no fusion) on synthetic
+scenes of every preset with seeds no training run used, against their exact GT depth.
+
+Each scene becomes a workspace the way a user's would (its GT cameras + sparse points → views, so
+depth ranges come from sparse points); every checkpoint then writes its depth maps into its own copy
+of that workspace. Per checkpoint and preset it reports the share of depths within 1 % (of the valid
+pixels and of all GT pixels), the same on the weakly textured pixels, and the confidence's use as a
+filter: AUC of confidence vs |error| < 1 % and the share of correct depths among those with confidence
+above ``fusion.conf_threshold``.
+
+    .venv/bin/python pipelines/eval_depth.py --out /tmp/evd --weights old=/tmp/ck/teacher0.pt \\
+        --weights new=runs/ft/checkpoints/last.pt --seeds 931 932
+
+Writes OUT/results.json (every number, per scene) and OUT/depth.md (the table, means over seeds).
+Selection of a recipe uses one set of seeds; the numbers a model card reports use another.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import shutil
+import sys
+import time
+from pathlib import Path
+
+import numpy as np
+
+REPO = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(REPO))
+sys.path.insert(0, str(REPO / "pipelines"))
+
+from pretrain import TRAIN_PRESETS, TRAIN_SEEDS, synthetic_workspace  # noqa: E402
+
+from patchrecon.log import logger, setup_logging  # noqa: E402
+
+
+def confidence_stats(pred: np.ndarray, conf: np.ndarray, gt: np.ndarray, threshold: float) -> dict:
+    """Additive counts of one view: correct (|error| < 1 %) among valid depths, above the threshold,
+    and the confidences themselves (for the AUC)."""
+    valid = (gt > 0) & (pred > 0) & np.isfinite(pred)
+    correct = np.abs(pred[valid] - gt[valid]) < 0.01 * gt[valid]
+    c = conf[valid]
+    above = c > threshold
+    return {"conf": c, "correct": correct, "above": int(above.sum()),
+            "above_correct": int(correct[above].sum())}
+
+
+def auc(scores: np.ndarray, positive: np.ndarray) -> float:
+    """Area under the ROC curve of ``scores`` for ``positive`` (Mann–Whitney U with tied ranks)."""
+    from scipy.stats import rankdata
+
+    n_pos, n = int(positive.sum()), len(positive)
+    if n_pos == 0 or n_pos == n:
+        return float("nan")
+    ranks = rankdata(scores)
+    return float((ranks[positive].sum() - n_pos * (n_pos + 1) / 2) / (n_pos * (n - n_pos)))
+
+
+def evaluate(ws: Path, scene: Path, threshold: float) -> dict:
+    """Depth and confidence metrics of one workspace's depth maps against the scene's GT."""
+    from patchrecon.evaluation.depth import evaluate_depth_dirs, resample_nearest
+    from patchrecon.io.pfm import read_pfm
+
+    depth = evaluate_depth_dirs(ws / "depth", scene / "gt_depth")["overall"]
+    weak = evaluate_depth_dirs(ws / "depth", scene / "gt_depth", region_dir=scene / "weak_masks")["overall"]
+    parts = []
+    for f in sorted((ws / "depth").glob("*.depth.pfm")):
+        stem = f.name[: -len(".depth.pfm")]
+        pred = read_pfm(f)
+        conf = read_pfm(ws / "depth" / f"{stem}.conf.pfm")
+        gt = resample_nearest(read_pfm(scene / "gt_depth" / f"{stem}.pfm"), *pred.shape[:2])
+        parts.append(confidence_stats(pred, conf, gt, threshold))
+    c = np.concatenate([p["conf"] for p in parts])
+    ok = np.concatenate([p["correct"] for p in parts])
+    above = sum(p["above"] for p in parts)
+    return {"within1": depth["within"]["1"], "within1_total": depth["within_total"]["1"],
+            "abs_rel": depth["abs_rel"], "valid_share": depth["valid_share"],
+            "weak_within1": weak["within"]["1"], "weak_within1_total": weak["within_total"]["1"],
+            "conf_auc": auc(c, ok), "above_share": above / max(len(c), 1),
+            "above_precision": sum(p["above_correct"] for p in parts) / max(above, 1)}
+
+
+def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path, sets: list[str]) -> dict:
+    """Depth maps of every scene with ``spec`` (in OUT/runs/<name>/<scene>) and their metrics."""
+    from patchrecon import depth
+    from patchrecon.cli.app import build_config
+    from patchrecon.config import replace_path
+
+    conf = build_config("default", None, sets)
+    replace_path(conf, "depth.weights", spec)
+    res = {}
+    for scene, ws in scenes:
+        target = out / "runs" / name / ws.name
+        if not (target / "depth").is_dir() or not any((target / "depth").glob("*.depth.pfm")):
+            shutil.rmtree(target, ignore_errors=True)
+            shutil.copytree(ws, target, ignore=shutil.ignore_patterns("depth", "pseudo", "checkpoints"))
+            t0 = time.time()
+            depth.main(conf.depth, conf.model, target)
+            logger.info(f"{name} {ws.name}: depth {time.time() - t0:.1f} s")
+        res[ws.name] = {"preset": ws.name.split("_", 1)[1].rsplit("_", 1)[0],
+                        **evaluate(target, scene, conf.fusion.conf_threshold)}
+    return res
+
+
+KEYS = ("within1", "within1_total", "weak_within1", "abs_rel", "conf_auc", "above_precision")
+
+
+def table(results: dict[str, dict]) -> str:
+    """Markdown: one row per (weights, preset), means over seeds, and an 'all' row per weights."""
+    lines = ["| weights | preset | scenes | " + " | ".join(KEYS) + " |", "|---" * (len(KEYS) + 3) + "|"]
+    for name, per_scene in results.items():
+        presets = sorted({r["preset"] for r in per_scene.values()})
+        for preset in [*presets, "all"]:
+            rows = [r for r in per_scene.values() if preset in ("all", r["preset"])]
+            cells = []
+            for k in KEYS:
+                vals = [r[k] for r in rows if r.get(k) is not None and np.isfinite(r[k])]
+                cells.append(f"{np.mean(vals):.4f}" if vals else "–")
+            lines.append(f"| {name} | {preset} | {len(rows)} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
+def main(argv: list[str] | None = None) -> int:
+    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p.add_argument("--out", type=Path, required=True)
+    p.add_argument("--weights", action="append", required=True, metavar="NAME=SPEC",
+                   help="a checkpoint to evaluate ('default', 'none' or a path), repeatable")
+    p.add_argument("--seeds", type=int, nargs="+", default=[931, 932])
+    p.add_argument("--presets", nargs="+", default=list(TRAIN_PRESETS))
+    p.add_argument("--views", type=int, default=8)
+    p.add_argument("--width", type=int, default=320)
+    p.add_argument("--height", type=int, default=240)
+    p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                   help="depth/fusion config override for every checkpoint (repeatable)")
+    args = p.parse_args(argv)
+    setup_logging(False)
+    clash = set(args.seeds) & set(TRAIN_SEEDS)
+    if clash:
+        p.error(f"seeds {sorted(clash)} are training seeds (pretrain.TRAIN_SEEDS): not held out")
+    scenes = [synthetic_workspace(args.out / "scenes", preset, seed, args.views, args.width, args.height)
+              for preset in args.presets for seed in args.seeds]
+    path = args.out / "results.json"
+    results = json.loads(path.read_text()) if path.exists() else {}
+    for item in args.weights:
+        name, _, spec = item.partition("=")
+        results[name] = run_weights(name, spec or name, scenes, args.out, args.sets)
+        path.write_text(json.dumps(results, indent=1))
+    md = table({n: results[n] for n in (i.partition("=")[0] for i in args.weights)})
+    (args.out / "depth.md").write_text(md + "\n")
+    print(md)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
