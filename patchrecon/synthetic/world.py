@@ -1,20 +1,24 @@
 """The geometry of a synthetic scene: meshes with materials, in millimetres, world z up.
 
-Two layouts (registry ``WORLDS``): ``orbit`` (a 1 m table with boxes, spheres, a low wall and a
-detailed displaced-sphere object, seen from all around) and ``facade`` (a 1.4 m × 0.65 m wall with
-relief, objects in front of it, seen from one side). Object positions jitter with the seed.
+Worlds (registry ``WORLDS``): ``orbit`` (a 1 m table with boxes, spheres, a low wall and a detailed
+displaced-sphere object, seen from all around), ``facade`` (a 1.4 m × 0.65 m wall with relief, objects
+in front of it, seen from one side), ``plane`` (the bare table) and ``clutter`` (the table with panels at
+several orientations, poles, a slat fence, an open crate, a bowl and steps). Object positions jitter
+with the seed.
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import Any
 
 import numpy as np
 import open3d as o3d
 
 from .materials import ROLES, Material
 from .noise import fbm, lattice_table
+from .shapes import make_bowl, make_crate, make_panel, make_pole, make_slats, make_steps, rotation
 
 
 @dataclass
@@ -29,6 +33,8 @@ class Mesh:
     material: Material = field(default_factory=Material)
     vertex_normals: np.ndarray | None = None
     """(V, 3) float64 unit normals for smooth shading."""
+    texture: Any = None
+    """``photos.PhotoTexture`` for materials with pattern 'photo' (attached by the generator)."""
 
 
 @dataclass
@@ -36,6 +42,8 @@ class World:
     meshes: list[Mesh]
     texture_table: np.ndarray
     """Lattice of the solid-texture noise (seeded)."""
+    texture_log: list[dict] = field(default_factory=list)
+    """Where each photo texture came from (``photos.attach_photo_textures``); empty without photos."""
 
     def raycasting_scene(self) -> o3d.t.geometry.RaycastingScene:
         """Open3D scene whose geometry ids are the indices into ``meshes``."""
@@ -149,10 +157,47 @@ def plane_world(materials: dict[str, Material], seed: int) -> World:
     return World([Mesh("ground", *make_quad(-500, 500, -500, 500), materials["ground"])], lattice_table(seed))
 
 
+def clutter_world(materials: dict[str, Material], seed: int) -> World:
+    """The 1 m table with tilted panels, poles, a slat fence, a crate open towards the front (-y) and
+    the top, a bowl, steps, a sphere in the crate and the blob: planes at many orientations, thin
+    structures with the ground showing between them, and concavities. Materials by role: panels
+    'wall', poles and slats 'box_small', crate and steps 'box_large', bowl 'sphere'."""
+    rng = np.random.default_rng([seed, 3])
+    table, j = lattice_table(seed), lambda xy, a: tuple(np.asarray(xy, dtype=float) + _jitter(rng, a))
+    m, crate_xy, crate_yaw = materials, j((-190, -10), 15), rng.uniform(-20, 20)
+    meshes = [Mesh("ground", *make_quad(-500, 500, -500, 500), m["ground"]),
+              Mesh("slats", *make_slats(9, 24, 10, 150 + rng.uniform(-20, 40), 16, j((0, 330), 15),
+                                        rng.uniform(-10, 10)), m["box_small"]),
+              Mesh("crate", *make_crate((210, 170, 130), crate_xy, crate_yaw),
+                   m["box_large"]),
+              Mesh("steps", *make_steps(4, 160, 55, 40, j((215, 150), 15), rng.uniform(-25, 25)),
+                   m["box_large"])]
+    panels = (((330, -80), (170, 120), 115, 60, 35), ((-360, 170), (190, 110), 95, -35, 70),
+              ((-20, -300), (160, 90), 70, 10, 80))  # (x, y), (width, height), z, yaw, tilt
+    for xy, size, z, yaw, tilt in panels:
+        cx, cy = j(xy, 15)
+        meshes.append(Mesh("panel", *make_panel(*size, (cx, cy, z), yaw + rng.uniform(-15, 15),
+                                                tilt + rng.uniform(-10, 10)), m["wall"]))
+    for xy in ((70, -90), (-80, 200), (330, 260), (-330, -230), (400, 60)):
+        v, t, n = make_pole(rng.uniform(4, 9), rng.uniform(140, 260), j(xy, 25))
+        meshes.append(Mesh("pole", v, t, m["box_small"], n))
+    cx, cy = j((170, -190), 15)
+    v, t, n = make_bowl(75.0, (cx, cy, 75.0))
+    meshes.append(Mesh("bowl", v, t, m["sphere"], n))
+    ball = np.asarray([*crate_xy, 46.0]) + rotation(crate_yaw) @ [25.0, 20.0, 0.0]  # inside, at the back
+    v, t, n = make_sphere(38.0, tuple(ball))
+    meshes.append(Mesh("sphere", v, t, m["sphere"], n))
+    cx, cy = j((20, 110), 15)
+    v, t, n = make_blob(70.0, (cx, cy, 85.0), table)
+    meshes.append(Mesh("detail", v, t, m["detail"], n))
+    return World(meshes, table)
+
+
 WORLDS: dict[str, Callable[[dict[str, Material], int], World]] = {
     "orbit": orbit_world,
     "facade": facade_world,
     "plane": plane_world,
+    "clutter": clutter_world,
 }
 
 __all__ = ["WORLDS", "World", "Mesh", "Material", "ROLES"]
