@@ -31,6 +31,8 @@ def synth(
     offset: str = typer.Option(None, "--offset", help="DX,DY,DZ: translate the scene, cameras included "
                                "(GT points move by exactly this; for metric checks)."),
     crop: str = typer.Option(None, "--crop", help="X0,Y0,Z0,X1,Y1,Z1: keep only GT points in this box."),
+    textures: Path = typer.Option(None, "--textures", help="Folder of photos (searched recursively, only "
+                                  "read) whose crops texture the surfaces; needed by the photo* presets."),
     overwrite: bool = OverwriteOpt,
 ) -> None:
     """Render a synthetic scene (see --help)."""
@@ -40,7 +42,7 @@ def synth(
     path = generate(preset, out, seed=seed, num_views=views, width=width, height=height,
                     image_format="jpg" if jpeg else "png", gt_spacing=gt_spacing,
                     offset=_floats(offset, 3, "--offset") or (0.0, 0.0, 0.0), crop=_floats(crop, 6, "--crop"),
-                    overwrite=overwrite)
+                    overwrite=overwrite, texture_dir=textures)
     console.print(f"synthetic scene '{preset}' → {path}  (evaluate with: patchrecon eval CLOUD.ply "
                   f"--gt-points {path / 'gt_points.ply'})", highlight=False)
 

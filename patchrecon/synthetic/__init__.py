@@ -17,16 +17,27 @@ Units are millimetres (DTU-like, so `patchrecon eval`'s DTU defaults --density 0
 apply as they are); world z is up. The background is an environment at infinity (sky gradient
 with clouds): depth 0 and mask 0 there. Presets are listed in ``PRESETS`` (`patchrecon synth
 --help`). The same arguments give byte-identical files.
+
+Photo textures: the presets in ``PHOTO_PRESETS`` (photo, photo_clutter, photo_clutter_weak,
+photo_facade) texture the surfaces with crops of real photos and need ``texture_dir``; for
+pretraining, e.g. ``[generate(p, root / f"{p}_{s}", seed=s, texture_dir=photos) for p in PHOTO_PRESETS
+for s in seeds]`` (``needs_texture_dir(preset)`` tells which presets require it).
 """
 
 from __future__ import annotations
 
 from typing import Any
 
-from .presets import PRESETS, Preset
+from .materials import uses_photos
+from .presets import PHOTO_PRESETS, PRESETS, Preset
 
-__all__ = ["generate", "PRESETS", "Preset", "GENERATOR"]
+__all__ = ["generate", "PRESETS", "PHOTO_PRESETS", "Preset", "GENERATOR", "needs_texture_dir"]
 GENERATOR = "patchrecon.synthetic"
+
+
+def needs_texture_dir(preset: str) -> bool:
+    """True if ``generate(preset, ...)`` needs ``texture_dir`` (a folder of photos)."""
+    return uses_photos(PRESETS[preset].materials)
 
 
 def __getattr__(name: str) -> Any:

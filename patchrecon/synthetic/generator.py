@@ -18,6 +18,8 @@ from ..scene import Scene, View
 from . import GENERATOR
 from .cameras import LAYOUTS, intrinsics
 from .export import dedupe, project, sparse_observations, visible_in, write_colmap_text
+from .materials import photo_materials, uses_photos
+from .photos import attach_photo_textures, list_images
 from .presets import PRESETS, Preset
 from .render import Rendered, flatten, render_view
 from .world import WORLDS
@@ -26,8 +28,14 @@ from .world import WORLDS
 def generate(preset: str, out: Path, seed: int = 0, num_views: int = 20, width: int = 640,
              height: int = 480, image_format: str = "png", gt_spacing: float = 1.0, gt_min_views: int = 2,
              sparse_points: int = 4000, offset: tuple[float, float, float] = (0.0, 0.0, 0.0),
-             crop: tuple[float, ...] | None = None, overwrite: bool = False) -> Path:
+             crop: tuple[float, ...] | None = None, overwrite: bool = False,
+             texture_dir: Path | None = None) -> Path:
     """Render the named preset into ``out`` (see the module docstring) and return ``out``.
+
+    ``texture_dir``: a folder of photos (any images, searched recursively; only read) whose crops
+    texture the surfaces: required by the presets in ``PHOTO_PRESETS``; with any other preset it turns
+    its textured procedural materials into photo crops. The crops follow from the seed and the sorted
+    file list; ``scene.json``'s meta lists them (``textures``: mesh, role, image, crop, texel_mm).
 
     For metric sanity checks: ``offset`` translates the whole scene, cameras included (the photos
     and depth maps stay identical, the GT points move by exactly ``offset``); ``crop``
@@ -36,12 +44,14 @@ def generate(preset: str, out: Path, seed: int = 0, num_views: int = 20, width: 
     An existing scene made with the same arguments is kept (skipped) unless ``overwrite``; the folder
     appears whole (written beside it, then renamed), so a killed run leaves no half scene.
     """
-    spec = _check_args(preset, num_views, width, height, image_format, gt_spacing)
+    spec = _check_args(preset, num_views, width, height, image_format, gt_spacing, texture_dir)
     out = Path(out)
     params = {"preset": preset, "seed": seed, "num_views": num_views, "width": width, "height": height,
               "image_format": image_format, "gt_spacing": gt_spacing, "gt_min_views": gt_min_views,
               "sparse_points": sparse_points, "offset": [float(v) for v in offset],
               "crop": None if crop is None else [float(v) for v in crop]}
+    if texture_dir is not None:  # only then: the params (and scene.json) of other scenes stay as they were
+        params["texture_dir"] = str(Path(texture_dir).resolve())
     if _existing(out, params, overwrite):
         logger.info(f"{out} already holds this synthetic scene: kept (use overwrite to redo)")
         return out
@@ -59,7 +69,7 @@ def generate(preset: str, out: Path, seed: int = 0, num_views: int = 20, width: 
 
 
 def _check_args(preset: str, num_views: int, width: int, height: int, image_format: str,
-                gt_spacing: float) -> Preset:
+                gt_spacing: float, texture_dir: Path | None) -> Preset:
     if preset not in PRESETS:
         raise PatchreconError(f"unknown synthetic preset '{preset}' (choose from {', '.join(PRESETS)})")
     if num_views < 2:
@@ -70,6 +80,11 @@ def _check_args(preset: str, num_views: int, width: int, height: int, image_form
         raise PatchreconError(f"image format must be 'png' or 'jpg', got '{image_format}'")
     if not gt_spacing > 0:
         raise PatchreconError(f"gt_spacing must be positive, got {gt_spacing}")
+    if texture_dir is None and uses_photos(PRESETS[preset].materials):
+        raise PatchreconError(f"preset '{preset}' textures its surfaces with crops of real photos: pass "
+                              f"texture_dir (--textures DIR), a folder of images")
+    if texture_dir is not None:
+        list_images(Path(texture_dir))  # raises now, before anything is rendered, if it holds none
     return PRESETS[preset]
 
 
@@ -108,10 +123,14 @@ def _replace_dir(tmp: Path, out: Path, overwrite: bool) -> None:
 def _render_all(spec: Preset, root: Path, params: dict) -> dict:
     """Render every view into ``root`` and write the GT exports; returns the scene meta."""
     seed, n, w, h = params["seed"], params["num_views"], params["width"], params["height"]
-    world = WORLDS[spec.world or spec.layout](spec.materials, seed)
+    textures = params.get("texture_dir")
+    materials = photo_materials(spec.materials) if textures else spec.materials
+    world = WORLDS[spec.world or spec.layout](materials, seed)
     offset = np.asarray(params["offset"], dtype=np.float64)
-    scene, geom = world.raycasting_scene(), flatten(world)
     K, poses = intrinsics(w, h), LAYOUTS[spec.layout](n)
+    if textures:
+        attach_photo_textures(world, Path(textures), seed, footprint_mm(K, poses, world.bounds))
+    scene, geom = world.raycasting_scene(), flatten(world)
     names = [f"{i:03d}.{params['image_format']}" for i in range(n)]
     depths, parts, views, weak = [], [], [], []
     for i, (name, E) in enumerate(zip(names, poses, strict=True)):
@@ -127,6 +146,8 @@ def _render_all(spec: Preset, root: Path, params: dict) -> dict:
     meta = _write_gt(root, spec, params, K, poses, names, depths, parts)
     meta["foreground_share"] = round(float(np.mean([(d > 0).mean() for d in depths])), 4)
     meta["weak_share"] = round(float(np.mean(weak)), 4)
+    if world.texture_log:
+        meta["textures"] = world.texture_log
     Scene(views=views, meta=meta).to_json(root / "scene.json")
     return meta
 
@@ -141,6 +162,12 @@ def _write_view(root: Path, name: str, r: Rendered) -> None:
     write_pfm(root / "gt_depth" / f"{stem}.pfm", r.depth)
     cv2.imwrite(str(root / "masks" / f"{stem}.png"), np.where(r.depth > 0, 255, 0).astype(np.uint8))
     cv2.imwrite(str(root / "weak_masks" / f"{stem}.png"), np.where(r.weak, 255, 0).astype(np.uint8))
+
+
+def footprint_mm(K: np.ndarray, poses: list[np.ndarray], bounds: np.ndarray) -> float:
+    """Size (mm) of one pixel at the mean distance of the cameras from the centre of ``bounds`` (2, 3)."""
+    centers = np.array([-E[:, :3].T @ E[:, 3] for E in poses])
+    return float(np.linalg.norm(centers - bounds.mean(0), axis=1).mean() / K[0, 0])
 
 
 def shift_pose(cam_from_world: np.ndarray, offset: np.ndarray) -> np.ndarray:

@@ -2,7 +2,7 @@
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 
 WEAK_AMPLITUDE = 0.05
 """Surfaces whose texture amplitude is below this are 'weakly textured' (exported as weak_masks)."""
@@ -19,7 +19,8 @@ class Material:
     amplitude: float = 0.8
     """Share of the pattern in the albedo (0: uniform ``color``)."""
     pattern: str = "fbm"
-    """Pattern name in ``noise.PATTERNS``."""
+    """Pattern name in ``noise.PATTERNS``, or 'photo': a crop of a real photo (``photos``; the albedo
+    is ``color`` + amplitude · (photo − ``color``), ``color2`` unused)."""
     frequency: float = 1.0 / 40.0
     """Cycles per mm of the pattern's first octave."""
     specular: float = 0.0
@@ -35,3 +36,13 @@ class Material:
 
 ROLES = ("ground", "wall", "box_large", "box_small", "sphere", "detail")
 """Material roles every preset defines."""
+
+
+def photo_materials(materials: dict[str, Material]) -> dict[str, Material]:
+    """The same materials with every textured (not weak) procedural pattern replaced by a photo crop."""
+    return {role: m if m.weak or m.pattern == "photo" else replace(m, pattern="photo", amplitude=1.0)
+            for role, m in materials.items()}
+
+
+def uses_photos(materials: dict[str, Material]) -> bool:
+    return any(m.pattern == "photo" for m in materials.values())

@@ -1,12 +1,17 @@
 """Named synthetic-scene presets (registry ``PRESETS``): texture, lighting, exposure, highlights,
 sensor noise and camera layout. ``patchrecon synth --help`` lists them with their descriptions.
+
+The presets in ``PHOTO_PRESETS`` texture their surfaces with crops of real photos and need
+``generate(..., texture_dir=FOLDER)`` (``patchrecon synth --textures FOLDER``): any folder of images,
+searched recursively. ``texture_dir`` also works with every other preset: its textured (not weak)
+procedural materials then become photo crops, its weak ones stay weak.
 """
 
 from __future__ import annotations
 
 from dataclasses import dataclass, field, replace
 
-from .materials import ROLES, Material
+from .materials import ROLES, Material, photo_materials
 
 WHITE = (0.82, 0.82, 0.80)
 
@@ -24,6 +29,8 @@ class Preset:
     """Degrees of azimuth the directional light turns between consecutive views (0: fixed light)."""
     gain_range: tuple[float, float] = (1.0, 1.0)
     """Per-view exposure gain drawn uniformly from this range."""
+    white_balance: float = 0.0
+    """Per-view white balance: red and blue gains exp(U(−x, x)) relative to green (0: neutral)."""
     specular: float = 0.0
     """Global factor on the materials' Blinn-Phong highlights (0: purely Lambertian)."""
     noise_sigma: float = 1.0
@@ -49,7 +56,13 @@ WEAK = {
     "box_large": Material(WHITE, (0.6, 0.6, 0.6), 0.015, "fbm", 1 / 40, specular=0.3),
     "sphere": Material(WHITE, (0.6, 0.6, 0.6), 0.02, "fbm", 1 / 25, 0.8, 40.0, True),
 }
-assert set(RICH) == set(ROLES) and set(WEAK) == set(ROLES)
+PHOTO = {**photo_materials(RICH),
+         "ground": Material(pattern="photo", amplitude=1.0, specular=0.15, shininess=60.0),
+         "wall": Material(pattern="photo", amplitude=1.0, specular=0.1)}
+"""Photo crops on every role, with highlights on the ground, walls/panels, boxes, spheres and the blob."""
+PHOTO_WEAK = {**PHOTO, "ground": WEAK["ground"], "wall": WEAK["wall"]}
+"""Photo crops, but the ground and the walls/panels near-uniform white (weak texture)."""
+assert all(set(m) == set(ROLES) for m in (RICH, WEAK, PHOTO, PHOTO_WEAK))
 
 _rich = Preset("rich solid textures everywhere, fixed light, mild noise (DTU-like easy case)", materials=RICH)
 _weak = Preset("large near-uniform white ground, wall, box and sphere; two textured objects anchor SfM "
@@ -75,3 +88,24 @@ PRESETS: dict[str, Preset] = {
                     "noise (σ = 3) all at once", light_motion=25.0, gain_range=(0.7, 1.3), specular=1.0,
                     noise_sigma=3.0),
 }
+
+_photo = Preset("the orbit table textured with crops of real photos (needs texture_dir), fixed light, mild "
+                "highlights, exposure 0.85–1.15× and white balance ±5 % per view", materials=PHOTO,
+                gain_range=(0.85, 1.15), white_balance=0.05, specular=0.6, noise_sigma=1.5)
+_clutter = replace(_photo, description="photo textures (needs texture_dir) on panels at several "
+                   "orientations, thin poles and slats, an open crate, a bowl and steps; the light turns 15° "
+                   "per view, highlights, exposure 0.7–1.3× and white balance ±10 % per view, noise σ = 2",
+                   world="clutter", light_motion=15.0, gain_range=(0.7, 1.3), white_balance=0.1, specular=1.0,
+                   noise_sigma=2.0)
+PHOTO_PRESETS: dict[str, Preset] = {
+    "photo": _photo,
+    "photo_clutter": _clutter,
+    "photo_clutter_weak": replace(_clutter, description="photo_clutter with a near-uniform white ground and "
+                                  "panels (weak texture beside photo texture; needs texture_dir)",
+                                  materials=PHOTO_WEAK),
+    "photo_facade": replace(_photo, description="forward-facing cameras before the relief wall, photo "
+                            "textures (needs texture_dir), exposure 0.7–1.3×, white balance ±10 % per view",
+                            layout="facade", gain_range=(0.7, 1.3), white_balance=0.1),
+}
+"""Presets textured with real photos (all need ``texture_dir``), for unsupervised pretraining."""
+PRESETS.update(PHOTO_PRESETS)

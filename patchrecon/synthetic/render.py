@@ -1,7 +1,7 @@
 """Render one view of a ``World``: Open3D ray casting (CPU) for visibility, exact float64 depth from the
-hit triangle's plane, numpy shading (solid texture × Lambert + ambient, optional shadows and
-Blinn-Phong highlights), an environment at infinity for rays that hit nothing, exposure gain, gamma
-2.2 and Gaussian sensor noise.
+hit triangle's plane, numpy shading (solid texture or photo crop × Lambert + ambient, optional
+shadows and Blinn-Phong highlights), an environment at infinity for rays that hit nothing, per-view
+exposure gain and white balance, gamma 2.2 and Gaussian sensor noise.
 
 The background is a sky/floor gradient with soft clouds that depends only on the ray direction, i.e.
 it lies at infinity: it has no depth (GT depth 0, mask 0) and it is photo-consistent only for
@@ -17,7 +17,9 @@ import numpy as np
 import open3d as o3d
 
 from .cameras import light_direction
+from .materials import WEAK_AMPLITUDE
 from .noise import PATTERNS, fbm
+from .photos import WEAK_STD, sample_texture
 from .presets import Preset
 from .world import World
 
@@ -77,6 +79,8 @@ class Hits:
     """(N, 3) unit shading normals facing the camera."""
     dirs: np.ndarray
     """(H·W, 3) unit ray directions (world)."""
+    face_normals: np.ndarray | None = None
+    """(N, 3) unit geometric normal of the hit triangle (either orientation)."""
 
 
 def pixel_rays(K: np.ndarray, cam_from_world: np.ndarray, width: int, height: int) -> tuple[np.ndarray, ...]:
@@ -112,26 +116,35 @@ def intersect(scene: o3d.t.geometry.RaycastingScene, geom: Geometry, center: np.
     normals /= np.linalg.norm(normals, axis=1, keepdims=True)
     normals *= np.where(np.einsum("ij,ij->i", normals, d) > 0, -1.0, 1.0)[:, None]
     unit = dirs / np.linalg.norm(dirs, axis=1, keepdims=True)
-    return Hits(depth, index, gid, points, normals, unit)
+    return Hits(depth, index, gid, points, normals, unit, plane[:, :3])
 
 
-def albedo(world: World, hits: Hits) -> np.ndarray:
-    """(N, 3) linear albedo from each mesh's material and solid texture at the world hit points."""
-    out = np.zeros((len(hits.index), 3))
+def surface(world: World, hits: Hits) -> tuple[np.ndarray, np.ndarray]:
+    """(N, 3) linear albedo and (N,) weak-texture flags from each mesh's material (solid texture or
+    photo crop) at the world hit points."""
+    out, weak = np.zeros((len(hits.index), 3)), np.zeros(len(hits.index), dtype=bool)
     for g, mesh in enumerate(world.meshes):
         sel = np.flatnonzero(hits.geometry == g)
         if len(sel) == 0:
             continue
         m = mesh.material
+        c1 = np.asarray(m.color)
+        if m.pattern == "photo":
+            tex = sample_texture(mesh.texture, hits.points[sel], hits.face_normals[sel], hits.normals[sel],
+                                 m.smooth)
+            out[sel] = c1 + m.amplitude * (tex[:, :3] - c1)
+            weak[sel] = (m.amplitude * tex[:, 3] < WEAK_STD) | (m.amplitude < WEAK_AMPLITUDE)
+            continue
         t = PATTERNS[m.pattern](hits.points[sel], world.texture_table, m.frequency)
-        c1, c2 = np.asarray(m.color), np.asarray(m.color2)
+        c2 = np.asarray(m.color2)
         out[sel] = c1 + (m.amplitude * t)[:, None] * (c2 - c1)
-    return out
+        weak[sel] = m.weak
+    return out, weak
 
 
 def shade(world: World, scene: o3d.t.geometry.RaycastingScene, hits: Hits, preset: Preset,
-          light: np.ndarray) -> np.ndarray:
-    """(N, 3) linear radiance: albedo × (ambient + diffuse · lit) + highlights · lit."""
+          light: np.ndarray, albedo: np.ndarray) -> np.ndarray:
+    """(N, 3) linear radiance: ``albedo`` (N, 3) × (ambient + diffuse · lit) + highlights · lit."""
     n_dot_l = np.clip(hits.normals @ light, 0.0, None)
     lit = n_dot_l > 0
     if preset.shadows and lit.any():
@@ -140,7 +153,7 @@ def shade(world: World, scene: o3d.t.geometry.RaycastingScene, hits: Hits, prese
         rays = np.concatenate([origins, np.broadcast_to(light, origins.shape)], axis=1).astype(np.float32)
         lit[sel] = ~scene.test_occlusions(o3d.core.Tensor(rays)).numpy()
     diffuse = preset.ambient + (1.0 - preset.ambient) * n_dot_l * lit
-    radiance = albedo(world, hits) * diffuse[:, None]
+    radiance = albedo * diffuse[:, None]
     if preset.specular > 0:
         ks = np.array([m.material.specular for m in world.meshes])[hits.geometry] * preset.specular
         shin = np.array([m.material.shininess for m in world.meshes])[hits.geometry]
@@ -170,6 +183,18 @@ def expose(radiance: np.ndarray, gain: float, noise_sigma: float, rng: np.random
     return np.clip(np.round(encoded), 0, 255).astype(np.uint8)
 
 
+def white_balance(seed: int, view: int, amount: float) -> np.ndarray:
+    """(3,) per-view RGB gains: red and blue exp(U(−amount, amount)) relative to green.
+
+    Example:
+        >>> g = white_balance(0, 3, 0.1)
+        >>> bool(g[1] == 1.0 and np.all(np.abs(np.log(g)) <= 0.1))
+        True
+    """
+    r, b = np.exp(np.random.default_rng([seed, 101, view]).uniform(-amount, amount, size=2))
+    return np.array([r, 1.0, b])
+
+
 @dataclass
 class Rendered:
     image: np.ndarray
@@ -188,14 +213,18 @@ def render_view(world: World, scene: o3d.t.geometry.RaycastingScene, geom: Geome
     center, dirs = pixel_rays(K, cam_from_world, width, height)
     hits = intersect(scene, geom, center, dirs)
     radiance = np.zeros((width * height, 3))
-    radiance[hits.index] = shade(world, scene, hits, preset, light_direction(view, preset.light_motion))
+    colors, weak_hits = surface(world, hits)
+    light = light_direction(view, preset.light_motion)
+    radiance[hits.index] = shade(world, scene, hits, preset, light, colors)
     background = np.flatnonzero(hits.depth == 0)
     radiance[background] = environment(world, hits.dirs[background])
+    if preset.white_balance > 0:
+        radiance *= white_balance(seed, view, preset.white_balance)
     rng = np.random.default_rng([seed, 100, view])
     lo, hi = preset.gain_range
     gain = rng.uniform(lo, hi) if hi > lo else lo
     image = expose(radiance, gain, preset.noise_sigma, rng)
     weak = np.zeros(width * height, dtype=bool)
-    weak[hits.index] = np.array([m.material.weak for m in world.meshes])[hits.geometry]
+    weak[hits.index] = weak_hits
     return Rendered(image.reshape(height, width, 3), hits.depth.reshape(height, width).astype(np.float32),
                     weak.reshape(height, width), hits)
