@@ -131,6 +131,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
+    p.add_argument("--textures", type=Path, default=None, help="photo folder of the photo presets")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="depth/fusion config override for every checkpoint (repeatable)")
     args = p.parse_args(argv)
@@ -138,7 +139,8 @@ def main(argv: list[str] | None = None) -> int:
     clash = set(args.seeds) & set(TRAIN_SEEDS)
     if clash:
         p.error(f"seeds {sorted(clash)} are training seeds (pretrain.TRAIN_SEEDS): not held out")
-    scenes = [synthetic_workspace(args.out / "scenes", preset, seed, args.views, args.width, args.height)
+    scenes = [synthetic_workspace(args.out / "scenes", preset, seed, args.views, args.width, args.height,
+                                  args.textures)
               for preset in args.presets for seed in args.seeds]
     path = args.out / "results.json"
     results = json.loads(path.read_text()) if path.exists() else {}

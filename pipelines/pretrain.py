@@ -55,24 +55,32 @@ TRAIN_SET = [
 ]
 
 
-def synthetic_scenes(root: Path, views: int, width: int, height: int) -> list[Path]:
+def synthetic_scenes(root: Path, views: int, width: int, height: int, textures: Path | None = None
+                     ) -> list[Path]:
     """Generate (once) one scene per (preset, seed) into root/syn_<preset>_<seed>, then make it a
     workspace like a user's (root/ws_<preset>_<seed>: its GT cameras + sparse points → views), so
-    training sees depth ranges from sparse points, not the generator's exact GT depth ranges."""
-    return [synthetic_workspace(root, preset, seed, views, width, height)[1]
-            for preset in TRAIN_PRESETS for seed in TRAIN_SEEDS]
+    training sees depth ranges from sparse points, not the generator's exact GT depth ranges.
+    With ``textures`` (a folder of photos) the photo-textured presets (PHOTO_PRESETS) are added."""
+    from patchrecon.synthetic import PHOTO_PRESETS
+
+    presets = TRAIN_PRESETS + (PHOTO_PRESETS if textures is not None else ())
+    return [synthetic_workspace(root, preset, seed, views, width, height, textures)[1]
+            for preset in presets for seed in TRAIN_SEEDS]
 
 
-def synthetic_workspace(root: Path, preset: str, seed: int, views: int, width: int, height: int
-                        ) -> tuple[Path, Path]:
-    """(scene root/syn_<preset>_<seed>, workspace root/ws_<preset>_<seed>), each made once."""
+def synthetic_workspace(root: Path, preset: str, seed: int, views: int, width: int, height: int,
+                        textures: Path | None = None) -> tuple[Path, Path]:
+    """(scene root/syn_<preset>_<seed>, workspace root/ws_<preset>_<seed>), each made once;
+    ``textures`` is the photo folder of the photo-textured presets (``needs_texture_dir``)."""
     from patchrecon import sfm
     from patchrecon import views as views_stage
     from patchrecon.config import SfMConfig, ViewsConfig
     from patchrecon.synthetic import generate
 
+    from patchrecon.synthetic import needs_texture_dir
+
     scene = generate(preset, root / f"syn_{preset}_{seed}", seed=seed, num_views=views, width=width,
-                     height=height)
+                     height=height, texture_dir=textures if needs_texture_dir(preset) else None)
     ws = root / f"ws_{preset}_{seed}"
     if not (ws / "scene.json").exists():
         sfm.main(SfMConfig(), scene / "images", ws, sparse=scene / "gt_colmap")
@@ -243,6 +251,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--card", type=Path, default=None, help="write MODEL_CARD.md with this eval.md")
     p.add_argument("--data", type=Path, default=None, help="training scenes folder (default OUT/data; "
                    "share one between runs of an ablation)")
+    p.add_argument("--textures", type=Path, default=None, help="a folder of photos: add the "
+                   "photo-textured synthetic presets (e.g. ../shared/data; read at training time only)")
     p.add_argument("--init", default="", help="start from these weights ('default', a path; empty: random)")
     p.add_argument("--teacher", default="", help="label the training scenes with this network and train "
                    "on its pseudo-labels too (teacher → student; 'default' or a checkpoint path)")
@@ -255,7 +265,7 @@ def main(argv: list[str] | None = None) -> int:
 
         t0 = time.time()
         root = args.data or args.out / "data"
-        data = synthetic_scenes(root, args.views, args.width, args.height)
+        data = synthetic_scenes(root, args.views, args.width, args.height, args.textures)
         if not args.no_real:
             data += real_scenes(root, args.real_max_size)
         extra = list(args.sets)
