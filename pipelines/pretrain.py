@@ -75,9 +75,7 @@ def synthetic_workspace(root: Path, preset: str, seed: int, views: int, width: i
     from patchrecon import sfm
     from patchrecon import views as views_stage
     from patchrecon.config import SfMConfig, ViewsConfig
-    from patchrecon.synthetic import generate
-
-    from patchrecon.synthetic import needs_texture_dir
+    from patchrecon.synthetic import generate, needs_texture_dir
 
     scene = generate(preset, root / f"syn_{preset}_{seed}", seed=seed, num_views=views, width=width,
                      height=height, texture_dir=textures if needs_texture_dir(preset) else None)
