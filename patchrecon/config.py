@@ -231,9 +231,11 @@ class SelfSupConfig:
     weights: str = "default"
     """Start point: 'default' (shipped checkpoint), 'none' (random init) or a checkpoint path."""
     steps: int = 150
-    """Adaptation steps on the scene's own views."""
+    """Adaptation steps on the scene's own views (in `run` with ``auto_size``: sized to the scene
+    unless set to another value)."""
     max_minutes: float = 12.0
-    """Time budget; adaptation stops at whichever of steps / minutes comes first."""
+    """Time budget; adaptation stops at whichever of steps / minutes comes first (in `run` with
+    ``auto_size``: ``budget_share`` of the estimated depth + fusion time unless set)."""
     lr: float = 2e-4
     """Adam learning rate for adaptation."""
     height: int = 256
@@ -267,6 +269,33 @@ class SelfSupConfig:
     ``max_depth_error`` for the labels; 0: fusion's own)."""
     pseudo_sfm: bool = True
     """Also use the SfM track points of ``sparse/`` as pseudo-labels (in the views of their track)."""
+    auto_size: bool = True
+    """In `run` (not the `selfsupervise` command): size the adaptation to the scene
+    (``selfsup_sizing``: crop from the image size, steps from the view count, time ≤ ``budget_share``
+    of the estimated depth + fusion time, from one timed depth inference), validate it (``validate``)
+    and skip it when ``min_steps`` do not fit. Only fields left at their defaults are sized: an
+    explicit ``steps`` or ``max_minutes`` (or ``height``/``width``) is kept as given."""
+    budget_share: float = 1 / 3
+    """With ``auto_size``: adaptation time ≤ this share of the estimated rest of `run` (depth + fusion)."""
+    min_steps: int = 20
+    """With ``auto_size``: fewer steps fit in the budget → no adaptation (one line says so; summary.json
+    records why). The measured gains (see ``pseudo_rounds``) took 40 steps."""
+    validate: bool = False
+    """Every ``val_every`` steps, the share of the pixels of ``val_views`` small views that
+    ``val_min_views`` sources confirm (fusion's consistency test, ``selfsup_validation``); stop after
+    ``val_patience`` checks without gain and keep the best weights; no gain at the first check → the
+    start weights are kept. `run` turns it on with ``auto_size``. Local runs only."""
+    val_every: int = 0
+    """Steps between validations (0: about 4 checks over the steps)."""
+    val_views: int = 2
+    """Validation views (evenly spread) whose confirmed share is measured, each with 3 sources."""
+    val_image_size: int = 160
+    """Longest side of the validation depth maps (small: a check of 2 views, 8 depth maps with their
+    sources, costs 3.4 s here, under one 128×160 step)."""
+    val_min_views: int = 2
+    """Agreeing sources (N2, fusion's ``fixed`` rule) that confirm a validation pixel."""
+    val_patience: int = 2
+    """Checks without gain before stopping."""
 
 
 @dataclass

@@ -164,9 +164,20 @@ def _views(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) 
 
 
 def _selfsupervise(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:
+    """Adaptation sized to the scene (``selfsup.auto_size``, ``selfsup_sizing.plan_for``): its steps,
+    crop and time budget, validation with early stop, or none when it cannot pay off."""
     from . import selfsup
 
-    selfsup.main(conf, ws.root, overwrite=opts.overwrite, executor=opts.executor or conf.executor)
+    plan = None
+    if conf.selfsup.auto_size and (opts.overwrite or not selfsup.finished(ws.root)):
+        from .selfsup_sizing import plan_for
+
+        plan = plan_for(conf, ws)
+        if not plan.skip:
+            logger.info(f"adaptation sized to the scene: ≤ {plan.steps} steps of {plan.width}x{plan.height}, "
+                        f"≤ {plan.budget_s:.0f} s (depth + fusion estimated at {plan.rest_s:.0f} s), "
+                        f"validated every {plan.val_every} steps")
+    selfsup.main(conf, ws.root, overwrite=opts.overwrite, executor=opts.executor or conf.executor, plan=plan)
 
 
 def _depth(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:

@@ -21,12 +21,20 @@ workers): every worker runs the same adaptation from the same weights on its own
 batch is the workers' count), so the weights stay identical everywhere; rank 0 writes the
 checkpoints and ``logs/selfsup_log.csv``, rank r > 0 ``logs/selfsup_log.rank<r>.csv``. The stop on
 time is agreed by all ranks. Pseudo-label rounds run only locally.
+
+Validation (``validate``, local runs; `run` turns it on with ``auto_size``, sized by
+``selfsup_sizing``): every ``val_every`` steps and at the end, the share of a few small views' pixels
+that fusion's consistency test confirms (``selfsup_validation``); the adaptation stops after
+``val_patience`` checks without gain and keeps the best weights. When no check beats the start
+weights (or the first check does not), ``adapted.pt`` holds the start weights, with ``discarded``
+saying why (also in summary.json): depth then uses the start weights. A plan with ``skip`` (too
+little budget) writes the start weights without adapting.
 """
 
 from __future__ import annotations
 
 import shutil
-from dataclasses import dataclass
+from dataclasses import asdict, dataclass
 from functools import partial as bind
 from pathlib import Path
 
@@ -39,6 +47,8 @@ from .errors import PatchreconError
 from .executor import SOLO, Executor, Group, open_executor
 from .log import logger
 from .runtime import load_weights
+from .selfsup_sizing import Plan, check_every
+from .selfsup_sizing import apply as apply_plan
 from .train import (
     Budget,
     CsvLog,
@@ -55,6 +65,7 @@ from .workspace import Workspace
 
 ADAPTED = "adapted.pt"
 PARTIAL = "adapting.pt"
+BEST = "adapting_best.pt"
 
 
 def eval_items(n: int, k: int) -> list[int]:
@@ -106,10 +117,16 @@ def _partial(path: Path, source: str) -> dict | None:
     return ckpt
 
 
+def finished(ws: Path) -> bool:
+    """The workspace holds a finished adaptation (``checkpoints/adapted.pt``)."""
+    return (Workspace(ws).checkpoints / ADAPTED).exists()
+
+
 def main(conf: PipelineConfig, ws: Path, overwrite: bool = False,
-         executor: ExecutorConfig | Executor | None = None) -> Path:
+         executor: ExecutorConfig | Executor | None = None, plan: Plan | None = None) -> Path:
     """Adapt on the workspace's views; returns ``WS/checkpoints/adapted.pt``. ``executor``: local
-    (default) or data-parallel on its workers (see the module docstring)."""
+    (default) or data-parallel on its workers (see the module docstring). ``plan``: the sizing `run`
+    chose (``selfsup_sizing.plan_for``), applied to ``conf.selfsup``; with ``skip`` no adaptation."""
     from .pseudo import pseudo_root
 
     ws = Workspace(ws)
@@ -119,12 +136,35 @@ def main(conf: PipelineConfig, ws: Path, overwrite: bool = False,
         return target
     if overwrite:
         partial.unlink(missing_ok=True)
+        (ws.checkpoints / BEST).unlink(missing_ok=True)
         shutil.rmtree(pseudo_root(ws), ignore_errors=True)
+    planned = {}
+    if plan is not None:
+        conf.selfsup = apply_plan(plan, conf.selfsup)
+        planned = {"plan": {k: round(v, 3) if isinstance(v, float) else v for k, v in asdict(plan).items()}}
     with timed() as info, open_executor(executor) as ex:
-        result = _adapt(conf, ws, target, partial) if ex.name == "local" else _adapt_parallel(conf, ws, ex)
-    ws.update_summary("selfsupervise", {**info, **result})
+        if plan is not None and plan.skip:
+            result = _skip(conf, ws, target, plan.skip)
+        elif ex.name == "local":
+            result = _adapt(conf, ws, target, partial)
+        else:
+            result = _adapt_parallel(conf, ws, ex)
+    if plan is not None:
+        info["seconds"] = round(info["seconds"] + plan.calibrate_s, 3)
+    ws.update_summary("selfsupervise", {**info, **result, **planned})
     dump_yaml(conf, ws.config_yaml)
     return target
+
+
+def _skip(conf: PipelineConfig, ws: Workspace, target: Path, why: str) -> dict:
+    """No adaptation: the start weights become ``adapted.pt`` (depth uses them), ``discarded`` = why."""
+    from .models.registry import save_checkpoint
+
+    w = load_weights(conf.selfsup.weights, conf.model, ws.checkpoints)
+    conf.model = w.model_conf
+    save_checkpoint(target, w.model, w.model_conf, 0, conf, start_weights=w.source, discarded=why)
+    logger.info(f"self-supervision skipped, depth uses the start weights: {why}")
+    return {"steps": 0, "skipped": why, "weights": w.source, "checkpoint": str(target)}
 
 
 def _adapt_parallel(conf: PipelineConfig, ws: Workspace, ex: Executor) -> dict:
@@ -182,6 +222,7 @@ class _Adaptation:
         self.conf, self.ws, self.partial, self.group = conf, ws, partial, group
         self.scene = read_workspace(ws.root)
         self.t, self.source = _trainer(conf, ws)
+        self.start_state = _copy_state(self.t.model)
         if group.size > 1:
             self.t.step = bind(_group_step, self.t, group)
         self.args = (tc.num_sources, sc.height, sc.width, sc.max_image_size, tc.seed)
@@ -200,6 +241,61 @@ class _Adaptation:
         name = "selfsup_log.csv" if group.rank == 0 else f"selfsup_log.rank{group.rank}.csv"
         self.log = CsvLog(ws.logs / name, keep_below=self.start if ckpt is not None else None)
         self.extra = {"start_weights": self.source, "loss_before": self.before}
+        self.stop, self.verdict, self.best_state = None, "", None
+        if sc.validate and group.size == 1:
+            self._start_validation(ckpt)
+        elif sc.validate:
+            logger.info("validation runs only locally: adapting on the workers without it")
+
+    def _start_validation(self, ckpt: dict | None) -> None:
+        """The validation views and the early-stop state (the start weights' share, or the resumed)."""
+        from .scene import Scene
+        from .selfsup_validation import EarlyStop, Validation
+
+        self.val = Validation(self.conf, self.ws, Scene.from_json(self.ws.scene_json))
+        if ckpt is not None and "early_stop" in ckpt:
+            self.stop = EarlyStop(**ckpt["early_stop"])
+            if self.stop.best_step > 0 and (self.ws.checkpoints / BEST).exists():
+                from .models.registry import read_checkpoint
+
+                self.best_state = read_checkpoint(self.ws.checkpoints / BEST)["model"]
+        else:
+            self.stop = EarlyStop(self.val(self.t.model, self.t.device), self.conf.selfsup.val_patience)
+        self.extra["early_stop"] = self.stop.state()
+
+    def validate(self, step: int) -> str:
+        """One check at ``step``: the best weights kept, the verdict ('stop', 'discard') set."""
+        from .models.registry import save_checkpoint
+
+        score = self.val(self.t.model, self.t.device)
+        verdict = self.stop.update(step, score)
+        logger.info(f"validation at step {step}: {score:.2%} of the pixels confirmed (start "
+                    f"{self.stop.before:.2%}, best {self.stop.best:.2%} at step {self.stop.best_step})")
+        if verdict == "better":
+            self.best_state = _copy_state(self.t.model)
+            save_checkpoint(self.ws.checkpoints / BEST, self.t.model, self.conf.model, step)
+        elif verdict in ("stop", "discard"):
+            self.verdict = verdict
+        self.extra["early_stop"] = self.stop.state()
+        self.checkpoint(step)
+        return verdict
+
+    def keep_best(self, step: int) -> tuple[int, str]:
+        """After the last step: a last check, then the best weights (or the start's) into the model
+        → (step of the weights kept, why they are the start weights or '')."""
+        if self.stop is None:
+            return step, ""
+        if not self.verdict and self.stop.history[-1][0] < step:
+            self.validate(step)
+        (self.ws.checkpoints / BEST).unlink(missing_ok=True)
+        if self.stop.best_step == 0:
+            self.t.model.load_state_dict(self.start_state)
+            checks = ", ".join(f"{v:.2%}" for _, v in self.stop.history[1:]) or "none"
+            return 0, (f"validation: no check ({checks} of the pixels confirmed) beat the start weights' "
+                       f"{self.stop.before:.2%}")
+        if self.best_state is not None and self.stop.best_step < step:
+            self.t.model.load_state_dict(self.best_state)
+        return self.stop.best_step, ""
 
     def checkpoint(self, step: int) -> None:
         if self.group.rank == 0:
@@ -224,16 +320,34 @@ class _Adaptation:
         for r, (a, b) in enumerate(round_bounds(sc.steps, sc.pseudo_rounds), start=1):
             if step >= b:
                 continue
-            if self.budget.exhausted():
+            if self.budget.exhausted() or self.verdict:
                 break
             pseudo, summary = self.labels(r, a)
             rounds += [summary] if summary else []
             dataset = MVSDataset([self.scene], *self.args, pseudo=pseudo)
             label = f"adapt {r}/{sc.pseudo_rounds}" if sc.pseudo_rounds > 0 else "adapt"
             batches = StepBatches(dataset, 1, self.conf.train.seed + self.group.rank)
-            step, terms = run_steps(self.t, batches, step, b, self.budget, self.log, self.checkpoint, label,
-                                    sc.checkpoint_every)
+            step, terms = self.steps(batches, step, b, label)
         return step, terms, rounds
+
+    def steps(self, batches: StepBatches, step: int, stop: int, label: str) -> tuple[int, dict]:
+        """``run_steps`` up to ``stop`` in pieces that end at the validation steps."""
+        sc = self.conf.selfsup
+        every = (sc.val_every or check_every(sc.steps)) if self.stop is not None else 0
+        terms = {}
+        while step < stop and not self.verdict:
+            end = min(stop, (step // every + 1) * every) if every > 0 else stop
+            step, terms = run_steps(self.t, batches, step, end, self.budget, self.log, self.checkpoint, label,
+                                    sc.checkpoint_every)
+            if step < end:  # the time budget
+                break
+            if every > 0 and step % every == 0:
+                self.validate(step)
+        return step, terms
+
+
+def _copy_state(model: torch.nn.Module) -> dict:
+    return {k: v.detach().clone() for k, v in model.state_dict().items()}
 
 
 def _adapt(conf: PipelineConfig, ws: Workspace, target: Path, partial: Path, group: Group = SOLO) -> dict:
@@ -244,13 +358,22 @@ def _adapt(conf: PipelineConfig, ws: Workspace, target: Path, partial: Path, gro
                 f"≤ {sc.max_minutes:g} min, {sc.width}x{sc.height} crops, {sc.pseudo_rounds} pseudo-label "
                 f"rounds; loss before {a.before:.4f}")
     step, terms, rounds = a.run()
+    kept, discarded = a.keep_best(step)
     after = a.t.evaluate(a.evalset, a.items)
+    extra = {**a.extra, "discarded": discarded} if discarded else a.extra
     if group.rank == 0:
-        save_state(target, a.t, conf, step, a.budget.elapsed(), loss_after=after, **a.extra)
+        save_state(target, a.t, conf, kept, a.budget.elapsed(), loss_after=after, **extra)
         partial.unlink(missing_ok=True)
     logger.info(f"adapted {step} steps ({format_terms(terms)}): loss {a.before:.4f} → {after:.4f} → {target}")
+    if discarded:
+        logger.info(f"self-supervision discarded, depth uses the start weights: {discarded}")
     out = {"steps": step, "loss_before": round(a.before, 5), "loss_after": round(after, 5),
            "weights": a.source, "views": len(a.scene), "checkpoint": str(target)}
+    if a.stop is not None:
+        out.update(kept_step=kept, stopped=a.verdict or ("time" if a.budget.exhausted() else "steps"),
+                   validation=a.stop.history)
+    if discarded:
+        out["discarded"] = discarded
     if rounds:
         out["pseudo_rounds"] = rounds
     return out

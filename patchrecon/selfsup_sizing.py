@@ -1,0 +1,194 @@
+"""How much self-supervision a scene is worth: the rule `run` sizes the adaptation with.
+
+``size_adaptation`` is the rule (pure numbers in, a ``Plan`` out); ``plan_for`` feeds it the scene's
+view count and image size and the estimated seconds of one depth view (``estimated_view_time``:
+``DEPTH_S_PER_MPIX_VIEW``, measured here), and keeps every field the user set away from its default.
+Timing a depth view instead (``time_depth_view``) cost 13 s on the scene below (the process's
+kernel compilation and two views, as much as its whole depth stage), so it is not the default; the
+planned steps hardly depend on the machine anyway: the budget and a step both scale with the depth
+time, only fusion's share does not.
+
+Measured on this project's 2-core CPU (shared), weak synthetic scene of 8 views 320×240, shipped
+network, N1 = 5, 4 training sources:
+
+- depth of one view at 320×240: 2.0 s (bf16; the first call 2.9 s), 4.7 s fp32; the whole stage
+  14.3 s for the 8 views; fusion 1.8 s (``FUSE_S_PER_MPIX``);
+- one adaptation step: 7.8–8.0 s on 128×160 crops, 18–24 s on 224×320 (VGG term on or off alike),
+  i.e. ``STEP_COST`` ≈ 6 depth-inference pixel-views per training pixel-view.
+
+So on that scene the rest of `run` is ~16 s and a third of it buys no step at all: the adaptation
+is skipped, where the fixed 150 steps / 12 min of before spent 12 min.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+
+from .config import PipelineConfig, SelfSupConfig
+from .workspace import Workspace
+
+DEPTH_S_PER_MPIX_VIEW = 5.2
+"""Depth-inference seconds per megapixel per view of the N1 group (2.0 s for 320×240, N1 = 5, bf16,
+shipped network; 0.65 s at 160×120)."""
+STEP_COST = 6.0
+"""Seconds of one training pixel-view (2 groups × (1 + sources) views per step, forward + backward,
+fp32) per second of one depth-inference pixel-view (module docstring: 7.8 s / 128×160 step vs
+2.0 s / 320×240 depth view → 7.4; 18–24 s / 224×320 → 4.9–6.3)."""
+FUSE_S_PER_MPIX = 2.9
+"""Fusion seconds per megapixel of depth map (1.77 s for 8 maps of 320×240, 10 sources)."""
+STEPS_PER_VIEW = 5
+"""Planned steps per view (8 views → 40 steps: the measured gain of ``SelfSupConfig.pseudo_rounds``)."""
+MAX_STEPS = 300
+CROPS = ((256, 320), (224, 288), (192, 256), (160, 224), (128, 160))
+"""Crop (height, width) candidates, largest first; the first that fits the images and lets the
+planned steps fit the budget is taken (else the smallest)."""
+CHECKS = 4
+"""Validations over the planned steps when ``val_every`` is 0."""
+
+
+@dataclass
+class Plan:
+    """The adaptation `run` does on a scene (``skip`` non-empty: none, and why)."""
+
+    steps: int
+    height: int
+    width: int
+    max_minutes: float
+    val_every: int
+    rest_s: float
+    """Estimated seconds of depth + fusion."""
+    budget_s: float
+    step_s: float
+    """Estimated seconds per step at the chosen crop."""
+    skip: str = ""
+    calibrate_s: float = 0.0
+    """Seconds the sizing itself took (with ``time_depth_view``: the timed depth inference)."""
+
+
+def check_every(steps: int) -> int:
+    """Steps between validations: about ``CHECKS`` over ``steps``, at least 5.
+
+    Example:
+        >>> check_every(40), check_every(8), check_every(300)
+        (10, 5, 75)
+    """
+    return max(5, math.ceil(steps / CHECKS))
+
+
+def crop_fits(image_hw: tuple[int, int], crop: tuple[int, int]) -> bool:
+    return crop[0] <= image_hw[0] and crop[1] <= image_hw[1]
+
+
+def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, depth_px: int,
+                    n1: int = 5, sources: int = 4, share: float = 1 / 3, min_steps: int = 20) -> Plan:
+    """The rule: ``n_views`` views whose adaptation images are ``image_hw`` (h, w), one depth view
+    of ``depth_px`` pixels with ``n1`` views taking ``view_s`` seconds.
+
+    rest = n_views · (view_s + FUSE_S_PER_MPIX · depth_px / 1e6); budget = share · rest; steps =
+    clip(STEPS_PER_VIEW · n_views, min_steps, MAX_STEPS) on the largest crop of ``CROPS`` inside the
+    images whose steps fit (step = STEP_COST · view_s · 2(1 + sources) · crop px / (n1 · depth_px),
+    plus one validation per ``check_every`` steps at a tenth of a step), else the steps the smallest
+    crop affords; fewer than ``min_steps`` → ``skip``.
+
+    Example:
+        >>> p = size_adaptation(8, (240, 320), 2.0, 320 * 240)
+        >>> p.skip != "", round(p.rest_s, 1), round(p.budget_s, 1)
+        (True, 17.8, 5.9)
+        >>> p = size_adaptation(100, (480, 640), 8.0, 640 * 480)
+        >>> p.skip, p.steps, (p.height, p.width), p.val_every
+        ('', 42, (128, 160), 11)
+    """
+    rest = n_views * (view_s + FUSE_S_PER_MPIX * depth_px / 1e6)
+    budget = share * rest
+    want = min(MAX_STEPS, max(min_steps, STEPS_PER_VIEW * n_views))
+    fitting = [c for c in CROPS if crop_fits(image_hw, c)] or [CROPS[-1]]
+
+    def step_s(crop: tuple[int, int]) -> float:
+        train = STEP_COST * view_s * 2 * (1 + sources) * crop[0] * crop[1] / (n1 * max(depth_px, 1))
+        return train * 1.1  # + one validation (~a tenth of a step) per check_every steps, rounded up
+
+    crop = next((c for c in fitting if want * step_s(c) <= budget), fitting[-1])
+    steps = min(want, int(budget // step_s(crop)))
+    plan = Plan(steps, crop[0], crop[1], budget / 60, check_every(steps), rest, budget, step_s(crop))
+    if steps < min_steps:
+        plan.skip = (f"{budget:.0f} s (≤ {share:.2g} of the ~{rest:.0f} s of depth + fusion) buys "
+                     f"{steps} steps of ~{step_s(crop):.1f} s, fewer than selfsup.min_steps = {min_steps}")
+    return plan
+
+
+def explicit(sc: SelfSupConfig, *names: str) -> bool:
+    """Any of the fields ``names`` set away from its default."""
+    default = SelfSupConfig()
+    return any(getattr(sc, n) != getattr(default, n) for n in names)
+
+
+def time_depth_view(conf: PipelineConfig, ws: Workspace) -> tuple[float, int]:
+    """(seconds, pixels) of the depth of view 0 as the depth stage runs it (its size, N1, bf16,
+    start weights): the second of two calls. The first pays the process's one-off warm-up (kernel
+    compilation: 10–20 s here, once per process, so the depth stage then does not pay it again)."""
+    from . import depth as dp
+    from .runtime import bf16_supported, load_weights, setup_device
+    from .scene import Scene
+
+    scene = Scene.from_json(ws.scene_json)
+    dp.fill_sources(scene, conf.depth.num_views - 1)
+    device = setup_device(conf.depth.device)
+    model = load_weights(conf.selfsup.weights, conf.model, ws.checkpoints).model.to(device).eval()
+    inp = dp.view_inputs(ws, scene, 0, conf.depth, dp.scene_range(scene))
+    bf16 = conf.depth.bf16 and bf16_supported(device)
+    dp.predict(model, inp, device, bf16)
+    t0 = time.perf_counter()
+    dp.predict(model, inp, device, bf16)
+    return time.perf_counter() - t0, inp.size[0] * inp.size[1]
+
+
+def estimated_view_time(conf: PipelineConfig, ws: Workspace) -> tuple[float, int]:
+    """(seconds, pixels) of the depth of view 0 at the depth stage's size, from ``DEPTH_S_PER_MPIX_VIEW``."""
+    from .depth import depth_size
+    from .scene import Scene
+
+    h, w = depth_size(Scene.from_json(ws.scene_json).views[0], conf.depth.max_image_size)
+    return DEPTH_S_PER_MPIX_VIEW * h * w / 1e6 * max(2, conf.depth.num_views), h * w
+
+
+def image_size(conf: PipelineConfig, ws: Workspace) -> tuple[int, tuple[int, int]]:
+    """(view count, (h, w) of view 0 resized to ``selfsup.max_image_size``)."""
+    from .data import resize_scale
+    from .scene import Scene
+
+    views = Scene.from_json(ws.scene_json).views
+    v = views[0]
+    s = resize_scale(v.width, v.height, conf.selfsup.max_image_size)
+    return len(views), (int(v.height * s), int(v.width * s))
+
+
+def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time) -> Plan:
+    """The plan for this workspace, with the fields the user set kept (``SelfSupConfig.auto_size``)."""
+    sc = conf.selfsup
+    n, hw = image_size(conf, ws)
+    if explicit(sc, "steps"):  # the user's step count: their (or the default) time cap, no skip
+        crop = (sc.height, sc.width) if explicit(sc, "height", "width") else \
+            next((c for c in CROPS if crop_fits(hw, c)), CROPS[-1])
+        return Plan(sc.steps, *crop, sc.max_minutes, sc.val_every or check_every(sc.steps), 0.0,
+                    60 * sc.max_minutes, 0.0)
+    t0 = time.perf_counter()
+    view_s, px = view_time(conf, ws)
+    calibrate_s = time.perf_counter() - t0
+    share = sc.budget_share
+    if explicit(sc, "max_minutes"):  # the user's time: share of nothing, all of theirs
+        share = 60 * sc.max_minutes / max(n * (view_s + FUSE_S_PER_MPIX * px / 1e6), 1e-9)
+    plan = size_adaptation(n, hw, view_s, px, conf.depth.num_views, conf.train.num_sources, share,
+                           sc.min_steps)
+    if explicit(sc, "height", "width"):
+        plan.height, plan.width = sc.height, sc.width
+    plan.val_every, plan.calibrate_s = sc.val_every or plan.val_every, calibrate_s
+    return plan
+
+
+def apply(plan: Plan, sc: SelfSupConfig) -> SelfSupConfig:
+    """``sc`` with the plan's steps, crop, minutes and validation."""
+    return dataclasses.replace(sc, steps=plan.steps, height=plan.height, width=plan.width,
+                               max_minutes=plan.max_minutes, val_every=plan.val_every, validate=True)

@@ -1,0 +1,137 @@
+"""The adaptation's own validation: how much of a few small views fusion's consistency test confirms.
+
+``Validation(conf, ws, scene)`` picks ``selfsup.val_views`` views (evenly spread), each with up to
+``VAL_SOURCES`` of its sources, and prepares their inputs once at the longest side
+``selfsup.val_image_size``. Calling it with a network gives the share of the validation views'
+pixels that ``selfsup.val_min_views`` sources confirm (``fusion.validated_depth``, fixed N2, the
+depth stage's precision, no confidence threshold: only geometric agreement counts). Measured on the
+weak scene of 8 views 320×240 (2 validation views, 160 px, bf16): the shipped network 0.188, after
+the fixed 24 steps (depth within 1 % 0.2007 → 0.2055) 0.227; one check 3.4 s (8 depth maps: the
+views and their sources), the first 12.6 s (kernel warm-up); in fp32 with 3 views 7.6 s.
+
+``EarlyStop`` turns the checks into decisions: keep going, stop (no gain in ``patience`` checks),
+or discard (the first check is no better than the start weights).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+from dataclasses import dataclass, field
+
+import numpy as np
+import torch
+
+from .config import PipelineConfig
+from .fusion import MapStore, validated_depth
+from .log import logger
+from .scene import Scene
+from .workspace import Workspace
+
+VAL_SOURCES = 3
+"""Sources per validation view (N2 ≤ this)."""
+MIN_GAIN = 0.002
+"""A check must beat the best share so far by this much (0.2 % of the pixels) to count as a gain."""
+
+
+class _Maps(MapStore):
+    """A MapStore over depth maps held in memory (no confidence: all ones)."""
+
+    def __init__(self, ws: Workspace, scene: Scene, maps: dict[int, np.ndarray]) -> None:
+        super().__init__(ws, scene, capacity=len(maps) + 2)
+        self.maps = maps
+
+    def has_depth(self, i: int) -> bool:
+        return i in self.maps
+
+    def depth(self, i: int) -> np.ndarray:
+        return self.maps[i]
+
+    def confidence(self, i: int, shape: tuple[int, int]) -> np.ndarray:
+        return np.ones(shape, np.float32)
+
+
+class Validation:
+    """Confirmed share of the validation views with a given network (module docstring)."""
+
+    def __init__(self, conf: PipelineConfig, ws: Workspace, scene: Scene) -> None:
+        from . import depth as dp
+        from .selfsup import eval_items
+
+        sc = conf.selfsup
+        self.ws, self.scene = ws, scene
+        dp.fill_sources(scene, max(conf.depth.num_views - 1, VAL_SOURCES))
+        dconf = dataclasses.replace(conf.depth, max_image_size=sc.val_image_size)
+        self.fconf = dataclasses.replace(conf.fusion, min_consistent_views=max(1, sc.val_min_views),
+                                         merge=False, conf_threshold=0.0)
+        refs = eval_items(len(scene), sc.val_views)
+        self.sources = {i: [s for s in scene.views[i].sources if s != i][:VAL_SOURCES] for i in refs}
+        self.bf16 = conf.depth.bf16
+        self.inputs, fallback = {}, dp.scene_range(scene)
+        for i in sorted(set(refs) | {s for ss in self.sources.values() for s in ss}):
+            try:
+                self.inputs[i] = dp.view_inputs(ws, scene, i, dconf, fallback)
+            except dp.UnusableView as e:
+                logger.info(f"validation: skipping {e}")
+        self.sources = {i: [s for s in ss if s in self.inputs] for i, ss in self.sources.items()
+                        if i in self.inputs}
+
+    @torch.no_grad()
+    def __call__(self, model: torch.nn.Module, device: torch.device) -> float:
+        """Share (0–1) of the validation views' pixels confirmed; the network is left in eval mode."""
+        from . import depth as dp
+        from .runtime import bf16_supported
+
+        model.eval()
+        maps, bf16 = {}, self.bf16 and bf16_supported(device)
+        for i, inp in self.inputs.items():
+            d, _ = dp.predict(model, inp, device, bf16)
+            lo, hi = inp.depth_range
+            d[(d < lo * (1 - 1e-5)) | (d > hi * (1 + 1e-5))] = 0
+            maps[i] = d
+        store = _Maps(self.ws, self.scene, maps)
+        kept = total = 0
+        for i, sources in self.sources.items():
+            d, _ = validated_depth(store, i, sources, self.fconf)
+            kept, total = kept + int((d > 0).sum()), total + d.size
+        return kept / max(total, 1)
+
+
+@dataclass
+class EarlyStop:
+    """Decisions from successive validation scores (higher is better); ``before``: the start weights'."""
+
+    before: float
+    patience: int = 2
+    best: float = float("nan")
+    best_step: int = 0
+    bad: int = 0
+    history: list[list[float]] = field(default_factory=list)
+    """[step, score] of every check, the start weights' (step 0) first."""
+
+    def __post_init__(self) -> None:
+        if not self.history:
+            self.best, self.history = self.before, [[0, self.before]]
+
+    def update(self, step: int, score: float) -> str:
+        """'better' (new best: keep these weights), 'go' (no gain yet), 'stop' (``patience`` checks
+        without gain) or 'discard' (the first check is no better than the start weights).
+
+        Example:
+            >>> e = EarlyStop(0.30, patience=2)
+            >>> [e.update(s, v) for s, v in [(10, 0.35), (20, 0.36), (30, 0.359), (40, 0.36)]]
+            ['better', 'better', 'go', 'stop']
+            >>> e.best_step, EarlyStop(0.30).update(10, 0.30)
+            (20, 'discard')
+        """
+        first = len(self.history) == 1
+        self.history.append([step, round(score, 5)])
+        if score >= self.best + MIN_GAIN:
+            self.best, self.best_step, self.bad = score, step, 0
+            return "better"
+        if first:
+            return "discard"
+        self.bad += 1
+        return "stop" if self.bad >= self.patience else "go"
+
+    def state(self) -> dict:
+        return dataclasses.asdict(self)

@@ -1,0 +1,210 @@
+"""Adaptation worth its minutes: the sizing rule, the budget cap, explicit settings kept, early stop on
+validation with the best weights kept, the discard and skip paths (start weights, said once)."""
+
+from __future__ import annotations
+
+import json
+import logging
+from pathlib import Path
+
+import numpy as np
+import pytest
+import torch
+
+from patchrecon import pipeline, selfsup
+from patchrecon import selfsup_sizing as sz
+from patchrecon.config import PipelineConfig, SelfSupConfig
+from patchrecon.scene import Scene
+from patchrecon.selfsup_validation import EarlyStop, Validation
+from patchrecon.workspace import Workspace
+from tests.test_data import make_plane_scene, plane_depth
+from tests.test_selfsup import _adapt_conf, _start, _weights_changed
+
+torch.set_num_threads(1)
+
+
+# -- the rule -----------------------------------------------------------------------------------
+
+
+def test_a_small_scene_is_skipped_and_a_large_one_gets_steps_within_its_budget() -> None:
+    small = sz.size_adaptation(8, (240, 320), 2.0, 320 * 240)  # the measured weak scene, this CPU
+    assert small.skip and "min_steps" in small.skip and small.steps < 20
+    assert small.rest_s == pytest.approx(8 * (2.0 + sz.FUSE_S_PER_MPIX * 0.0768))
+    assert small.budget_s == pytest.approx(small.rest_s / 3)
+    large = sz.size_adaptation(400, (480, 640), 8.0, 640 * 480)
+    assert not large.skip and 20 <= large.steps <= sz.MAX_STEPS
+    assert large.steps * large.step_s <= large.budget_s <= large.rest_s / 3 + 1e-9  # the cap
+    assert large.max_minutes == pytest.approx(large.budget_s / 60)
+    assert large.val_every == sz.check_every(large.steps) and large.steps // large.val_every >= 3
+    more = sz.size_adaptation(800, (480, 640), 8.0, 640 * 480)
+    assert more.steps > large.steps  # more views: more budget, more steps
+
+
+def test_steps_follow_the_views_and_the_crop_grows_with_the_budget_but_stays_inside_the_images() -> None:
+    rich = sz.size_adaptation(10, (480, 640), 1.0, 640 * 480, share=100.0)  # budget to spare
+    assert not rich.skip and rich.steps == 10 * sz.STEPS_PER_VIEW and (rich.height, rich.width) == (256, 320)
+    few = sz.size_adaptation(2, (480, 640), 1.0, 640 * 480, share=100.0)
+    assert few.steps == 20  # min_steps
+    many = sz.size_adaptation(1000, (480, 640), 1.0, 640 * 480, share=100.0)
+    assert many.steps == sz.MAX_STEPS
+    small_images = sz.size_adaptation(10, (200, 300), 1.0, 300 * 200, share=100.0)
+    assert (small_images.height, small_images.width) == (192, 256)
+    tight = sz.size_adaptation(40, (480, 640), 1.0, 640 * 480, share=1.0)
+    assert tight.height * tight.width < rich.height * rich.width
+    assert tight.steps * tight.step_s <= tight.budget_s
+    half = sz.size_adaptation(400, (480, 640), 8.0, 640 * 480, share=1 / 6)
+    full = sz.size_adaptation(400, (480, 640), 8.0, 640 * 480, share=1 / 3)
+    assert half.budget_s == pytest.approx(full.budget_s / 2) and half.steps < full.steps
+
+
+def _timer(calls: list):
+    def view_time(conf, ws):
+        calls.append(1)
+        return 8.0, 640 * 480
+    return view_time
+
+
+def test_plan_for_sizes_only_what_the_user_left_at_its_default(tmp_path: Path) -> None:
+    ws = Workspace(make_plane_scene(tmp_path / "ws", n_views=4, width=80, height=64))
+    conf, calls = PipelineConfig(), []
+    conf.selfsup.max_image_size = 640
+    plan = sz.plan_for(conf, ws, _timer(calls))
+    assert calls and plan.skip and plan.budget_s == pytest.approx(plan.rest_s / 3)
+    assert (plan.height, plan.width) == (128, 160)  # the images are 64x80: the smallest crop
+    view_s, px = sz.estimated_view_time(conf, ws)  # the default: the measured constant, no inference
+    assert px == 64 * 80 and view_s == pytest.approx(sz.DEPTH_S_PER_MPIX_VIEW * 64 * 80 / 1e6 * 5)
+    conf.selfsup.max_minutes = 30.0  # explicit time: the budget is the user's
+    plan = sz.plan_for(conf, ws, _timer(calls))
+    assert plan.budget_s == pytest.approx(1800) and not plan.skip and plan.steps == 20
+    conf.selfsup.steps, calls[:] = 7, []  # explicit steps: kept, no timing, no skip
+    conf.selfsup.height, conf.selfsup.width = 64, 96
+    plan = sz.plan_for(conf, ws, _timer(calls))
+    assert (plan.steps, plan.height, plan.width, plan.max_minutes) == (7, 64, 96, 30.0) and not calls
+    assert not plan.skip and plan.val_every == 5
+    sc = sz.apply(plan, SelfSupConfig())
+    assert sc.validate and (sc.steps, sc.height, sc.width, sc.val_every) == (7, 64, 96, 5)
+
+
+# -- early stopping -------------------------------------------------------------------------------
+
+
+def test_early_stop_on_a_plateau_keeps_the_best_and_discards_a_first_check_without_gain() -> None:
+    e = EarlyStop(0.40, patience=2)
+    scores = [0.45, 0.50, 0.52, 0.521, 0.519]  # a plateau after step 30
+    verdicts = [e.update(10 * (k + 1), s) for k, s in enumerate(scores)]
+    assert verdicts == ["better", "better", "better", "go", "stop"] and (e.best_step, e.best) == (30, 0.52)
+    assert EarlyStop(0.40).update(10, 0.40) == "discard"
+    assert EarlyStop(0.40).update(10, 0.30) == "discard"
+    again = EarlyStop(**EarlyStop(0.4).state())  # the resumed state
+    assert again.history == [[0, 0.4]] and again.best == 0.4
+
+
+def _plateau(scores: list[float], seen: list | None = None):
+    """A Validation.__call__ returning ``scores`` one by one (the start weights' first); the weights
+    it saw go into ``seen``."""
+    it = iter(scores)
+
+    def call(self, model, device):
+        if seen is not None:
+            seen.append({k: v.clone() for k, v in model.state_dict().items()})
+        return next(it)
+    return call
+
+
+def _val_conf(steps: int, every: int, start: Path) -> PipelineConfig:
+    conf = _adapt_conf(steps, start)
+    conf.selfsup.validate, conf.selfsup.val_every, conf.selfsup.val_patience = True, every, 2
+    conf.selfsup.eval_views = 1
+    return conf
+
+
+def test_selfsupervise_stops_on_a_validation_plateau_and_keeps_the_best_step(tmp_path, monkeypatch) -> None:
+    ws = make_plane_scene(tmp_path / "ws", n_views=3, sources=True)
+    start = _start(tmp_path / "start.pt")
+    seen: list[dict] = []
+    monkeypatch.setattr(Validation, "__call__", _plateau([0.2, 0.3, 0.4, 0.4, 0.4, 0.9, 0.9], seen))
+    path = selfsup.main(_val_conf(10, 1, start), ws)
+    s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
+    assert s["steps"] == 4 and s["stopped"] == "stop" and s["kept_step"] == 2, s  # not 10 steps
+    assert [v[0] for v in s["validation"]] == [0, 1, 2, 3, 4] and "discarded" not in s
+    ckpt = torch.load(path, weights_only=True)
+    assert ckpt["step"] == 2 and _weights_changed(path, start) > 1e-4
+
+    def diff(a: dict, b: dict) -> float:
+        return max(float((a[k].float() - b[k].float()).abs().max()) for k in a if a[k].is_floating_point())
+    assert len(seen) == 5 and diff(ckpt["model"], seen[2]) == 0.0 and diff(ckpt["model"], seen[4]) > 0
+    with open(ws / "logs" / "selfsup_log.csv") as f:
+        assert len(f.readlines()) == 1 + 4
+    assert not [p.name for p in (ws / "checkpoints").glob("adapting*.pt")]  # the best and partial files
+
+
+def test_a_first_check_without_gain_discards_the_adaptation(tmp_path, monkeypatch) -> None:
+    ws = make_plane_scene(tmp_path / "ws", n_views=3, sources=True)
+    start = _start(tmp_path / "start.pt")
+    monkeypatch.setattr(Validation, "__call__", _plateau([0.5, 0.45]))
+    path = selfsup.main(_val_conf(12, 3, start), ws)
+    s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
+    assert s["steps"] == 3 and s["stopped"] == "discard" and s["kept_step"] == 0
+    assert "beat the start weights' 50.00%" in s["discarded"], s
+    ckpt = torch.load(path, weights_only=True)
+    assert ckpt["discarded"] == s["discarded"] and _weights_changed(path, start) == 0.0
+
+
+def test_the_confirmed_share_is_high_for_the_true_depth_and_low_for_a_wrong_one(tmp_path) -> None:
+    ws = Workspace(make_plane_scene(tmp_path / "ws", n_views=5, sources=True))
+    conf = PipelineConfig()
+    conf.selfsup.val_image_size, conf.selfsup.val_views = 0, 2
+    val = Validation(conf, ws, Scene.from_json(ws.scene_json))
+    assert len(val.sources) == 2 and all(len(s) >= 2 for s in val.sources.values())
+
+    class Fake(torch.nn.Module):
+        def __init__(self, noise: float) -> None:
+            super().__init__()
+            self.noise, self.rng = noise, np.random.default_rng(0)
+
+        def forward(self, images, K, E, lo, hi):
+            h, w = images.shape[-2:]
+            d = plane_depth(K[0, 0].double().numpy(), E[0, 0].double().numpy(), h, w)
+            d = d * (1 + self.noise * self.rng.standard_normal(d.shape))
+            d = torch.from_numpy(np.clip(d, float(lo), float(hi))).float()[None]
+            return {"depth": d, "confidence": torch.ones_like(d)}
+
+    right, wrong = val(Fake(0.0), torch.device("cpu")), val(Fake(0.05), torch.device("cpu"))
+    assert right > 0.8 and wrong < 0.3, (right, wrong)  # measured 0.93 / 0.06
+
+
+# -- the skip path in run -------------------------------------------------------------------------
+
+
+class _Lines(logging.Handler):
+    def __init__(self) -> None:
+        super().__init__(logging.INFO)
+        self.lines: list[str] = []
+
+    def emit(self, record: logging.LogRecord) -> None:
+        self.lines.append(record.getMessage())
+
+
+def test_run_skips_an_adaptation_its_budget_cannot_pay_for_and_says_why_once(tmp_path) -> None:
+    from patchrecon.log import logger
+
+    ws = Workspace(make_plane_scene(tmp_path / "ws", n_views=4, sources=True))
+    start = _start(tmp_path / "start.pt")
+    conf = _adapt_conf(150, start)  # the default steps: sized to the scene
+    conf.selfsup.height, conf.selfsup.width = 256, 320
+    conf.depth.bf16, conf.depth.num_views = False, 3
+    lines, level = _Lines(), logger.level
+    logger.addHandler(lines)
+    logger.setLevel(logging.INFO)
+    try:
+        pipeline._selfsupervise(conf, ws.root / "images", ws, pipeline.RunOptions())
+    finally:
+        logger.removeHandler(lines)
+        logger.setLevel(level)
+    s = json.loads(ws.summary_json.read_text())["selfsupervise"]
+    assert "min_steps" in s["skipped"] and s["steps"] == 0 and s["plan"]["skip"] == s["skipped"]
+    said = [x for x in lines.lines if "skipped" in x]
+    assert len(said) == 1 and "depth uses the start weights" in said[0], lines.lines
+    path = ws.checkpoints / "adapted.pt"
+    assert _weights_changed(path, start) == 0.0 and torch.load(path, weights_only=True)["discarded"]
+    assert not (ws.root / "logs" / "selfsup_log.csv").exists()  # not one step spent
