@@ -81,7 +81,24 @@ def evaluate(ws: Path, scene: Path, threshold: float) -> dict:
             "above_precision": sum(p["above_correct"] for p in parts) / max(above, 1)}
 
 
-def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path, sets: list[str]) -> dict:
+def cloud_metrics(ws: Path, scene: Path, conf) -> dict:
+    """Fusion of the workspace's depth maps (``conf.fusion``) against the GT points: F@1/2/5, accuracy,
+    completeness (the scenes' units, as the benchmark harness measures synthetic scenes)."""
+    from patchrecon import fusion
+    from patchrecon.evaluation.pointcloud import evaluate_cloud, read_points
+
+    fusion.main(conf.fusion, ws)
+    pts = read_points(ws / "fused.ply")
+    if len(pts) == 0:
+        return {"f2": 0.0, "f1": 0.0, "f5": 0.0, "points": 0}
+    c = evaluate_cloud(pts, read_points(scene / "gt_points.ply"), tolerances=("1", "2", "5"), max_dist=20.0,
+                       density=0.2)
+    return {"f1": c["fscore"]["1"], "f2": c["fscore"]["2"], "f5": c["fscore"]["5"],
+            "accuracy": c["accuracy"], "completeness": c["completeness"], "points": len(pts)}
+
+
+def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path, sets: list[str],
+                fuse: bool = False) -> dict:
     """Depth maps of every scene with ``spec`` (in OUT/runs/<name>/<scene>) and their metrics."""
     from patchrecon import depth
     from patchrecon.cli.app import build_config
@@ -100,10 +117,12 @@ def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path
             logger.info(f"{name} {ws.name}: depth {time.time() - t0:.1f} s")
         res[ws.name] = {"preset": ws.name.split("_", 1)[1].rsplit("_", 1)[0],
                         **evaluate(target, scene, conf.fusion.conf_threshold)}
+        if fuse:
+            res[ws.name].update(cloud_metrics(target, scene, conf))
     return res
 
 
-KEYS = ("within1", "within1_total", "weak_within1", "abs_rel", "conf_auc", "above_precision")
+KEYS = ("within1", "within1_total", "weak_within1", "abs_rel", "conf_auc", "above_precision", "f2")
 
 
 def table(results: dict[str, dict]) -> str:
@@ -131,6 +150,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
+    p.add_argument("--fuse", action="store_true", help="also fuse and score the cloud (F@1/2/5)")
     p.add_argument("--textures", type=Path, default=None, help="photo folder of the photo presets")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="depth/fusion config override for every checkpoint (repeatable)")
@@ -146,7 +166,7 @@ def main(argv: list[str] | None = None) -> int:
     results = json.loads(path.read_text()) if path.exists() else {}
     for item in args.weights:
         name, _, spec = item.partition("=")
-        results[name] = run_weights(name, spec or name, scenes, args.out, args.sets)
+        results[name] = run_weights(name, spec or name, scenes, args.out, args.sets, args.fuse)
         path.write_text(json.dumps(results, indent=1))
     md = table({n: results[n] for n in (i.partition("=")[0] for i in args.weights)})
     (args.out / "depth.md").write_text(md + "\n")

@@ -63,7 +63,7 @@ def synthetic_scenes(root: Path, views: int, width: int, height: int, textures: 
     With ``textures`` (a folder of photos) the photo-textured presets (PHOTO_PRESETS) are added."""
     from patchrecon.synthetic import PHOTO_PRESETS
 
-    presets = TRAIN_PRESETS + (PHOTO_PRESETS if textures is not None else ())
+    presets = TRAIN_PRESETS + (tuple(PHOTO_PRESETS) if textures is not None else ())
     return [synthetic_workspace(root, preset, seed, views, width, height, textures)[1]
             for preset in presets for seed in TRAIN_SEEDS]
 
