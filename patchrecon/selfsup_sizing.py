@@ -17,7 +17,8 @@ network, N1 = 5, 4 training sources:
   i.e. ``STEP_COST`` ≈ 6 depth-inference pixel-views per training pixel-view.
 
 So on that scene the rest of `run` is ~16 s and a third of it buys no step at all: the adaptation
-is skipped, where the fixed 150 steps / 12 min of before spent 12 min.
+is skipped, where the fixed 150 steps / 12 min of before spent 834 s (24 steps of 256×320) for depth
+within 1 % 0.2007 → 0.2055 (held-out seed 931).
 """
 
 from __future__ import annotations

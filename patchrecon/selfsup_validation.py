@@ -7,7 +7,9 @@ pixels that ``selfsup.val_min_views`` sources confirm (``fusion.validated_depth`
 depth stage's precision, no confidence threshold: only geometric agreement counts). Measured on the
 weak scene of 8 views 320×240 (2 validation views, 160 px, bf16): the shipped network 0.188, after
 the fixed 24 steps (depth within 1 % 0.2007 → 0.2055) 0.227; one check 3.4 s (8 depth maps: the
-views and their sources), the first 12.6 s (kernel warm-up); in fp32 with 3 views 7.6 s.
+views and their sources), the first 12.6 s (kernel warm-up); in fp32 with 3 views 7.6 s. After 9
+steps of 128×160 (`run --set selfsup.max_minutes=4`) the check fell 0.188 → 0.181 and the
+adaptation was discarded: those weights' depth within 1 % is 0.2004 against the start's 0.2007.
 
 ``EarlyStop`` turns the checks into decisions: keep going, stop (no gain in ``patience`` checks),
 or discard (the first check is no better than the start weights).
