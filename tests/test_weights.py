@@ -95,3 +95,40 @@ def test_stage_confidence_separates_right_from_wrong_depths(tmp_path):
     (p_final, kept_final), (p_stages, kept_stages) = precision(final), precision(stages)
     assert kept_final > 0.9 and kept_stages < kept_final - 0.05, (kept_final, kept_stages)
     assert p_stages > p_final + 0.02, (p_final, p_stages)
+
+
+def test_default_checkpoint_beats_random_init_in_bf16_and_on_the_compiled_path(tmp_path, monkeypatch):
+    """The depth stage's two fast paths keep the shipped network's lead over random init: bf16
+    autocast (where the CPU has bf16) and the compiled cost-volume kernels (forced on at this small
+    size, and checked to have run), each within a few points of fp32 eager."""
+    from patchrecon.io.pfm import read_pfm
+    from patchrecon.models import fasttaps
+    from patchrecon.models.registry import build_model
+    from patchrecon.runtime import autocast, bf16_supported
+
+    torch.set_num_threads(1)
+    torch.manual_seed(0)
+    s = _sample(tmp_path, views=5, width=320, height=256, index=2)
+    gt = read_pfm(tmp_path / "syn" / "gt_depth" / f"{int(s['ref_index']):03d}.pfm")
+    valid = gt > 0
+
+    def within_2pct(model, bf16=False):
+        with autocast(torch.device("cpu"), bf16):
+            depth = _predict(model, s)[0].astype(np.float64)
+        return float((np.abs(depth[valid] - gt[valid]) < 0.02 * gt[valid]).mean())
+
+    model = load_weights("default", ModelConfig()).model
+    random = within_2pct(build_model(ModelConfig()))
+    fp32 = within_2pct(model)
+    scores = {"fp32": fp32}
+    if bf16_supported(torch.device("cpu")):
+        scores["bf16"] = within_2pct(model, bf16=True)
+    monkeypatch.setattr(fasttaps, "MIN_SAMPLES", 1)
+    monkeypatch.setitem(fasttaps._STATE, "fn", None)
+    monkeypatch.setitem(fasttaps._STATE, "enabled", True)
+    scores["compiled"] = within_2pct(model)
+    if fasttaps._STATE["fn"] is None or not fasttaps._STATE["enabled"]:
+        pytest.skip("torch.compile unavailable here: the compiled path fell back to eager")
+    for name, v in scores.items():
+        assert v >= 0.3 and v >= 3 * random, (name, v, random)
+        assert abs(v - fp32) < 0.03, (name, v, fp32)
