@@ -208,9 +208,10 @@ class TrainConfig:
     device: str = "cpu"
     """'cpu' or 'cuda'."""
     bf16: bool = False
-    """bf16 autocast for training (CUDA, or CPUs with AMX/AVX-512-bf16). Off by default: with torch
-    2.13's oneDNN, CPU bf16 training of the paper-size network hangs or crashes in the 3D weight
-    gradient (see models/cpu_conv.py); inference (DepthConfig.bf16) is unaffected."""
+    """bf16 autocast for training (CUDA, or CPUs with AMX/AVX-512-bf16). Off by default. On the CPU the
+    3D weight gradients are computed in float32 (torch 2.13's oneDNN bf16 kernel aborts, segfaults
+    or returns NaN on wide inputs, see models/cpu_conv.py), so bf16 training runs, but it was no
+    faster than float32 here (160×128, 1 thread: 3.05 vs 2.92 s/step; pipelines/bench_train_step.py)."""
     num_threads: int = 0
     """torch threads (0: torch's default)."""
     checkpoint_every: int = 200

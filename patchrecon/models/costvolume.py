@@ -3,8 +3,11 @@
 Forward: per band of reference rows, sum and sum of squares over the views accumulate in float32
 (no stack of all warped volumes); the variance E[x²] − E[x]² is written into the (channels-last)
 result. Backward: the warped source samples are not stored — each source is re-sampled from its
-feature table and ∂var/∂x_i = 2(x_i − mean)/N is splatted back onto the table (index_add), so a
-training step keeps only the mean and the bilinear taps per band.
+feature table and ∂var/∂x_i = 2(x_i − mean)/N is splatted back onto the table, so a training
+step keeps only the mean and the bilinear taps per band. The splat accumulates with
+``index_put_(accumulate=True)``: the same additions in the same order as ``warping.splat_taps``'s
+``index_add_`` (bit-identical, tested), which torch 2.13 runs as a sorting scatter_add, 10–25 %
+slower at training sizes (C 8–16; about even at C 32).
 """
 
 from __future__ import annotations
@@ -15,6 +18,9 @@ import torch
 
 from .fasttaps import fast_variance, variance_applies
 from .warping import sample_taps, splat_taps
+
+FAST_SPLAT = [True]
+"""Table gradients with ``splat_rows`` (True) or the reference ``warping.splat_taps`` (benchmarks, tests)."""
 
 
 def variance_volume(
@@ -93,8 +99,20 @@ class _Variance(torch.autograd.Function):
                 continue
             x = sample_taps(table, idx, wts).view(shape)
             g_x = x.sub_(mean).mul_(g2)
-            g_tables.append(splat_taps(g_x.view(-1, shape[-1]), idx, wts, table.shape[0]))
+            splat = splat_rows if FAST_SPLAT[0] else splat_taps
+            g_tables.append(splat(g_x.view(-1, shape[-1]), idx, wts, table.shape[0]))
         return (g_ref, None, None, *g_tables)
+
+
+def splat_rows(g: torch.Tensor, idx: torch.Tensor, wts: torch.Tensor, rows: int) -> torch.Tensor:
+    """``warping.splat_taps`` (the (rows, C) float32 table gradient of sample gradients g (N, C) at
+    taps idx, wts (N, 4)), accumulated by ``index_put_``: bit-identical, faster on the CPU."""
+    out = torch.zeros(rows, g.shape[1], dtype=torch.float32, device=g.device)
+    g = g.float()
+    buf = torch.empty_like(g)  # one product buffer for the 4 taps (no fresh pages per tap)
+    for k in range(4):
+        out.index_put_((idx[:, k],), torch.mul(g, wts[:, k : k + 1], out=buf), accumulate=True)
+    return out
 
 
 def rows_for_budget(C: int, D: int, W: int, budget_mb: float, sources: int = 0) -> int:
