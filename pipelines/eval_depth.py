@@ -1,5 +1,6 @@
-"""Held-out depth quality of checkpoints: the depth stage alone (no adaptation, no fusion) on synthetic
-scenes of every preset with seeds no training run used, against their exact GT depth.
+"""Held-out depth quality of checkpoints: the depth stage (``--adapt N``: after N steps of
+``selfsupervise`` on the scene; ``--fuse``: then fusion, scored on the GT points) on synthetic scenes of
+every preset with seeds no training run used, against their exact GT depth.
 
 Each scene becomes a workspace the way a user's would (its GT cameras + sparse points → views, so
 depth ranges come from sparse points); every checkpoint then writes its depth maps into its own copy
@@ -98,14 +99,20 @@ def cloud_metrics(ws: Path, scene: Path, conf) -> dict:
 
 
 def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path, sets: list[str],
-                fuse: bool = False) -> dict:
-    """Depth maps of every scene with ``spec`` (in OUT/runs/<name>/<scene>) and their metrics."""
-    from patchrecon import depth
+                fuse: bool = False, adapt: int = 0) -> dict:
+    """Depth maps of every scene with ``spec`` (in OUT/runs/<name>/<scene>) and their metrics; with
+    ``adapt`` > 0, ``selfsupervise`` (that many steps, the ``selfsup`` settings of ``sets``) on the
+    scene first and depth from the adapted weights."""
+    from patchrecon import depth, selfsup
     from patchrecon.cli.app import build_config
     from patchrecon.config import replace_path
 
     conf = build_config("default", None, sets)
     replace_path(conf, "depth.weights", spec)
+    if adapt > 0:
+        replace_path(conf, "selfsup.weights", spec)
+        replace_path(conf, "selfsup.steps", adapt)
+        replace_path(conf, "depth.weights", "adapted")
     res = {}
     for scene, ws in scenes:
         target = out / "runs" / name / ws.name
@@ -113,8 +120,10 @@ def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path
             shutil.rmtree(target, ignore_errors=True)
             shutil.copytree(ws, target, ignore=shutil.ignore_patterns("depth", "pseudo", "checkpoints"))
             t0 = time.time()
+            if adapt > 0:
+                selfsup.main(conf, target)
             depth.main(conf.depth, conf.model, target)
-            logger.info(f"{name} {ws.name}: depth {time.time() - t0:.1f} s")
+            logger.info(f"{name} {ws.name}: {'adaptation + ' if adapt else ''}depth {time.time() - t0:.1f} s")
         res[ws.name] = {"preset": ws.name.split("_", 1)[1].rsplit("_", 1)[0],
                         **evaluate(target, scene, conf.fusion.conf_threshold)}
         if fuse:
@@ -150,6 +159,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--views", type=int, default=8)
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
+    p.add_argument("--adapt", type=int, default=0, help="selfsupervise steps before depth (0: none); "
+                   "selfsup settings (e.g. selfsup.pseudo_rounds=1) through --set")
     p.add_argument("--fuse", action="store_true", help="also fuse and score the cloud (F@1/2/5)")
     p.add_argument("--textures", type=Path, default=None, help="photo folder of the photo presets")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
@@ -166,7 +177,7 @@ def main(argv: list[str] | None = None) -> int:
     results = json.loads(path.read_text()) if path.exists() else {}
     for item in args.weights:
         name, _, spec = item.partition("=")
-        results[name] = run_weights(name, spec or name, scenes, args.out, args.sets, args.fuse)
+        results[name] = run_weights(name, spec or name, scenes, args.out, args.sets, args.fuse, args.adapt)
         path.write_text(json.dumps(results, indent=1))
     md = table({n: results[n] for n in (i.partition("=")[0] for i in args.weights)})
     (args.out / "depth.md").write_text(md + "\n")

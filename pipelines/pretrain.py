@@ -182,6 +182,26 @@ def last_terms(log: Path, window: int = 50) -> dict:
     return out
 
 
+BASE_NOTE = """Why the overrides: 160×128 crops in fp32 because a 2-core CPU does ~1.5 s a step there (bf16
+training needs the tiled conv3d workaround and was not faster); λ5 = 0 (the only VGG-16 here is HED's
+edge-tuned one and it triples the step); λ4 = 0 from random init (with the paper's λ4 and depth scale
+the network collapsed to a constant depth; even at the reduced scale the term slows the first
+hundreds of steps); the rate halves every 4 epochs of ~170 samples instead of the paper's 2 epochs of
+DTU (which would stop learning within the budget)."""
+
+
+def recipe_note(prov: dict) -> str:
+    """Why the recipe looks as it does: the base recipe's reasons, or the fine-tuning run's start."""
+    sets = prov.get("train_set", [])
+    init = next((s.split("=", 1)[1] for s in sets if s.startswith("train.init_weights=")), "")
+    if not init:
+        return BASE_NOTE
+    teacher = prov.get("teacher") or "none"
+    return (f"Fine-tuned from `{Path(init).name}` (the lineage below), pseudo-labels of teacher "
+            f"`{Path(teacher).name}` on every training scene (`--teacher`); the overrides of the base "
+            f"recipe apply (reasons below).\n\n{BASE_NOTE}")
+
+
 def write_card(weights: Path, eval_md: Path | None = None) -> Path:
     """MODEL_CARD.md beside the weights, from the checkpoint's provenance and an evaluation table."""
     import torch
@@ -210,12 +230,7 @@ Produced by `pipelines/pretrain.py` in this repository (never edited by hand); l
 
 Ground truth used in training: no depth maps, ever (photos, cameras, sparse points).
 
-Why the overrides: 160×128 crops in fp32 because a 2-core CPU does ~1.5 s a step there (bf16
-training needs the tiled conv3d workaround and was not faster); λ5 = 0 (the only VGG-16 here is HED's
-edge-tuned one and it triples the step); λ4 = 0 from random init (with the paper's λ4 and depth scale
-the network collapsed to a constant depth; even at the reduced scale the term slows the first
-hundreds of steps — the per-scene `selfsupervise` adds it back); the rate halves every 4 epochs of
-~170 samples instead of the paper's 2 epochs of DTU (which would stop learning within the budget).
+{recipe_note(prov)}
 
 ## Final loss terms (mean of the last 50 logged steps, μ-weighted sums over stages)
 
@@ -225,9 +240,7 @@ hundreds of steps — the per-scene `selfsupervise` adds it back); the rate halv
 
 """
     if eval_md is not None and Path(eval_md).exists():
-        text += ("## Evaluation (`pipelines/eval_default.py`)\n\nThe synthetic scenes are held out (seeds "
-                 f"{EVAL_SEEDS}, never trained on); the real scenes' photos and cameras (no depth) were "
-                 "among the training data.\n\n" + Path(eval_md).read_text())
+        text += Path(eval_md).read_text()
     card = weights.parent / "MODEL_CARD.md"
     card.write_text(text)
     return card
