@@ -174,9 +174,10 @@ def _selfsupervise(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunO
 
         plan = plan_for(conf, ws)
         if not plan.skip:
+            why = (f"depth + fusion estimated at {plan.rest_s:.0f} s" if plan.rest_s > 0
+                   else "selfsup.steps set")
             logger.info(f"adaptation sized to the scene: ≤ {plan.steps} steps of {plan.width}x{plan.height}, "
-                        f"≤ {plan.budget_s:.0f} s (depth + fusion estimated at {plan.rest_s:.0f} s), "
-                        f"validated every {plan.val_every} steps")
+                        f"≤ {plan.budget_s:.0f} s ({why}), validated every {plan.val_every} steps")
     selfsup.main(conf, ws.root, overwrite=opts.overwrite, executor=opts.executor or conf.executor, plan=plan)
 
 
