@@ -177,9 +177,12 @@ def main(argv: list[str] | None = None) -> int:
     results = json.loads(path.read_text()) if path.exists() else {}
     for item in args.weights:
         name, _, spec = item.partition("=")
-        results[name] = run_weights(name, spec or name, scenes, args.out, args.sets, args.fuse, args.adapt)
+        results.setdefault(name, {}).update(run_weights(name, spec or name, scenes, args.out, args.sets,
+                                                        args.fuse, args.adapt))
         path.write_text(json.dumps(results, indent=1))
-    md = table({n: results[n] for n in (i.partition("=")[0] for i in args.weights)})
+    names = [i.partition("=")[0] for i in args.weights]
+    asked = {ws.name for _, ws in scenes}
+    md = table({n: {k: r for k, r in results[n].items() if k in asked} for n in names})
     (args.out / "depth.md").write_text(md + "\n")
     print(md)
     return 0
