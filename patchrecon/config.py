@@ -210,8 +210,9 @@ class TrainConfig:
     bf16: bool = False
     """bf16 autocast for training (CUDA, or CPUs with AMX/AVX-512-bf16). Off by default. On the CPU the
     3D weight gradients are computed in float32 (torch 2.13's oneDNN bf16 kernel aborts, segfaults
-    or returns NaN on wide inputs, see models/cpu_conv.py), so bf16 training runs, but it was no
-    faster than float32 here (160×128, 1 thread: 3.05 vs 2.92 s/step; pipelines/bench_train_step.py)."""
+    or returns NaN on wide inputs, see models/cpu_conv.py), so bf16 training runs: 640×512, 1 thread,
+    loaded 2-core machine: 55 vs 64 s/step (0.86×), peak RSS 12.6 vs 15.0 GB; 160×128: 3.05 vs 2.92
+    s/step (pipelines/bench_train_step.py)."""
     num_threads: int = 0
     """torch threads (0: torch's default)."""
     checkpoint_every: int = 200
