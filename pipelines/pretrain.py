@@ -4,6 +4,8 @@ synthetic scenes of every preset plus the real scenes of ../shared/data, then ex
 
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --minutes 60            # CPU
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --minutes 9 --device cuda
+    .venv/bin/python pipelines/pretrain.py --out runs/r1 --init default --teacher default --finetune \
+        --set train.max_steps=200 --no-export                 # a pseudo-label round (teacher → student)
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --export-only            # copy weights
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --export-only --no-export \
         --card runs/eval_default/eval.md                                                # card only
@@ -32,14 +34,20 @@ SHARED = REPO.parent / "shared" / "data"
 TRAIN_PRESETS = ("rich", "weak", "lighting", "specular", "noisy", "facade", "facade_weak", "hard")
 TRAIN_SEEDS = (11, 12)
 EVAL_SEEDS = (901, 902)
-"""Seeds of the held-out evaluation scenes: never used for training."""
+"""Seeds of the held-out evaluation scenes of eval_default.py: never used for training. The
+fine-tuning rounds were selected on seed 931 and reported on seed 932 (pipelines/eval_depth.py)."""
+FINETUNE = ["train.lr=0.00025", "loss.w_smooth=0.1", "loss.smooth_norm=mean"]
+"""The fine-tuning rounds of the shipped checkpoint (``--init``, ``--teacher``, 200 steps each; model
+card): from trained weights the mean-normalised smoothness does not collapse, and with the teacher's
+pseudo-labels it gave +0.016 depth within 1 % on the selection seed (ablation in the model card)."""
 REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
 
 TRAIN_SET = [
     # 2 CPU cores: small crops (a 288x224 fp32 step takes ~25 s here, a 160x128 one a few seconds).
     "train.height=128", "train.width=160", "train.max_image_size=320", "train.batch_size=1",
-    # bf16 training hangs in oneDNN's 3D weight gradient on this torch build (see models/cpu_conv.py).
+    # bf16 training runs (models/cpu_conv.py computes the 3D weight gradients in fp32: oneDNN's bf16
+    # ones abort with torch 2.13) but was not faster at 160x128 (3.05 vs 2.92 s a step, 1 thread).
     "train.bf16=false",
     "train.num_sources=4", "train.checkpoint_every=100",
     # VGG on full-size images is ~3x the rest of a CPU step, and the only VGG here is HED's
@@ -267,6 +275,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--init", default="", help="start from these weights ('default', a path; empty: random)")
     p.add_argument("--teacher", default="", help="label the training scenes with this network and train "
                    "on its pseudo-labels too (teacher → student; 'default' or a checkpoint path)")
+    p.add_argument("--finetune", action="store_true", help="the fine-tuning round's settings (FINETUNE) on "
+                   "top of the recipe; with --init and --teacher")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="config override on top of the recipe (repeatable)")
     args = p.parse_args(argv)
@@ -279,7 +289,7 @@ def main(argv: list[str] | None = None) -> int:
         data = synthetic_scenes(root, args.views, args.width, args.height, args.textures)
         if not args.no_real:
             data += real_scenes(root, args.real_max_size)
-        extra = list(args.sets)
+        extra = (FINETUNE if args.finetune else []) + list(args.sets)
         if args.init:
             extra.append(f"train.init_weights={resolve_weights(args.init)}")
         if args.teacher:
