@@ -37,9 +37,18 @@ EVAL_SEEDS = (901, 902)
 """Seeds of the held-out evaluation scenes of eval_default.py: never used for training. The
 fine-tuning rounds were selected on seed 931 and reported on seed 932 (pipelines/eval_depth.py)."""
 FINETUNE = ["train.lr=0.00025", "loss.w_smooth=0.1", "loss.smooth_norm=mean"]
-"""The fine-tuning rounds of the shipped checkpoint (``--init``, ``--teacher``, 200 steps each; model
-card): from trained weights the mean-normalised smoothness does not collapse, and with the teacher's
-pseudo-labels it gave +0.016 depth within 1 % on the selection seed (ablation in the model card)."""
+"""A pseudo-label round on top of trained weights (``--init W --teacher W --finetune``, 200 steps).
+Measured (not shipped): from the default checkpoint, on held-out synthetic scenes (8 presets, 8 views
+320×240; selection seed 931 → report seed 932) depth within 1 % 0.468 → 0.484 (round 1) → 0.487
+(round 2) [932: 0.472 → 0.485 → 0.489], weak pixels 0.162 → 0.177 → 0.183, F@2 0.295 → 0.310 →
+0.316; ablation on 931 (200 steps each): same objective 0.470, + pseudo-labels 0.483, + smoothness
+(λ4 0.1, depth / its mean; no collapse from trained weights) 0.476, both 0.484. But on the real
+scenes, whose photos are in the training set, the share of SfM observations the depth maps meet
+within 1 % fell: templeSR 0.768 → 0.755 → 0.737, dinoSR 0.744 → 0.633 (round 2), and already 0.688
+with the same objective and no new term (the restart at lr 2.5e-4 on 85 % synthetic samples pulls
+the network to the synthetic domain) — so the default checkpoint stays the base one. Next: real
+photos weighted up (photo-textured presets, real scenes through SfM), a lower rate, and the real
+scenes' SfM agreement (pipelines/eval_sparse.py) in the selection."""
 REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
 
