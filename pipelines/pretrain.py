@@ -45,9 +45,10 @@ Measured (not shipped): from the default checkpoint, on held-out synthetic scene
 (λ4 0.1, depth / its mean; no collapse from trained weights) 0.476, both 0.484. But on the real
 scenes, whose photos are in the training set, the share of SfM observations the depth maps meet
 within 1 % fell: templeSR 0.768 → 0.755 → 0.737, dinoSR 0.744 → 0.633 (round 2), and already 0.688
-with the same objective and no new term (the restart at lr 2.5e-4 on 85 % synthetic samples pulls
-the network to the synthetic domain) — so the default checkpoint stays the base one. Next: real
-photos weighted up (photo-textured presets, real scenes through SfM), a lower rate, and the real
+with the same objective and no new term — so the default checkpoint stays the base one. Not the rate
+alone: at lr 5e-5 with the photo-textured presets added (one round, 200 steps) dinoSR still fell to
+0.656 (templeSR 0.764; synthetic 931 within 1 % 0.479, F@2 0.292). Next: real photos weighted up
+(real scenes through SfM, more of them), depth at the real scenes' size in training, and the real
 scenes' SfM agreement (pipelines/eval_sparse.py) in the selection."""
 REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
