@@ -223,7 +223,7 @@ def depth_view(job: DepthJob, i: int) -> dict:
     except UnusableView as e:
         return {"skipped": str(e)}
     depth, confidence = predict(job.model, inp, job.device, job.bf16, job.conf.confidence)
-    dropped = _drop_out_of_range(depth, confidence, inp.depth_range, job.conf.keep_out_of_range)
+    dropped = drop_out_of_range(depth, confidence, inp.depth_range, job.conf.keep_out_of_range)
     write_view(output_paths(job.ws, job.scene.views[i]), depth, confidence, inp.K_ref)
     return {"dropped": dropped}
 
@@ -285,8 +285,10 @@ def _run(conf: DepthConfig, model_conf: ModelConfig, ws: Workspace, scene: Scene
             "notes": [w.note] if w.note else []}
 
 
-def _drop_out_of_range(depth: np.ndarray, conf: np.ndarray, rng: tuple[float, float], keep: bool) -> int:
-    """Zero (in place) depths outside the view's range; returns how many."""
+def drop_out_of_range(depth: np.ndarray, conf: np.ndarray, rng: tuple[float, float],
+                      keep: bool = False) -> int:
+    """Zero (in place) depths (and their confidences) outside the view's range; returns how many.
+    The depth stage's rule, also applied by the pseudo-label pass and the adaptation's validation."""
     tol = 1e-5 * rng[1]  # float32 soft-argmax rounding
     bad = (depth > 0) & ((depth < rng[0] - tol) | (depth > rng[1] + tol))
     if keep:

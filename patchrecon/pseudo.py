@@ -81,9 +81,7 @@ def depth_pass(conf: PipelineConfig, ws: Workspace, scene: Scene, model: torch.n
             logger.info(f"pseudo-labels: skipping {e}")
             continue
         d, c = dp.predict(model, inp, device, False)
-        lo, hi = inp.depth_range
-        out = (d < lo * (1 - 1e-5)) | (d > hi * (1 + 1e-5))
-        d[out], c[out] = 0, 0
+        dp.drop_out_of_range(d, c, inp.depth_range)
         write_pfm(maps.depth_path(view.stem), d)
         write_pfm(maps.conf_path(view.stem), c)
         done.append(i)

@@ -86,9 +86,8 @@ class Validation:
         model.eval()
         maps, bf16 = {}, self.bf16 and bf16_supported(device)
         for i, inp in self.inputs.items():
-            d, _ = dp.predict(model, inp, device, bf16)
-            lo, hi = inp.depth_range
-            d[(d < lo * (1 - 1e-5)) | (d > hi * (1 + 1e-5))] = 0
+            d, c = dp.predict(model, inp, device, bf16)
+            dp.drop_out_of_range(d, c, inp.depth_range)
             maps[i] = d
         store = _Maps(self.ws, self.scene, maps)
         kept = total = 0

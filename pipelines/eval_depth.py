@@ -59,19 +59,22 @@ def auc(scores: np.ndarray, positive: np.ndarray) -> float:
 
 
 def evaluate(ws: Path, scene: Path, threshold: float) -> dict:
-    """Depth and confidence metrics of one workspace's depth maps against the scene's GT."""
-    from patchrecon.evaluation.depth import evaluate_depth_dirs, resample_nearest
+    """Depth and confidence metrics of one workspace's depth maps against the scene's GT (each map
+    read once: the sums of ``evaluation.depth`` on all and on the weak pixels, the confidence counts)."""
+    from patchrecon.evaluation.depth import _region, add_sums, depth_metrics, depth_sums, match_views
+    from patchrecon.evaluation.depth import resample_nearest as resample
     from patchrecon.io.pfm import read_pfm
 
-    depth = evaluate_depth_dirs(ws / "depth", scene / "gt_depth")["overall"]
-    weak = evaluate_depth_dirs(ws / "depth", scene / "gt_depth", region_dir=scene / "weak_masks")["overall"]
-    parts = []
-    for f in sorted((ws / "depth").glob("*.depth.pfm")):
-        stem = f.name[: -len(".depth.pfm")]
-        pred = read_pfm(f)
-        conf = read_pfm(ws / "depth" / f"{stem}.conf.pfm")
-        gt = resample_nearest(read_pfm(scene / "gt_depth" / f"{stem}.pfm"), *pred.shape[:2])
-        parts.append(confidence_stats(pred, conf, gt, threshold))
+    parts, all_sums, weak_sums = [], None, None
+    for stem, p_path, g_path in match_views(ws / "depth", scene / "gt_depth"):
+        pred = read_pfm(p_path)
+        gt = resample(read_pfm(g_path), *pred.shape[:2])
+        weak_mask = resample(_region(scene / "weak_masks", stem), *gt.shape)
+        s, w = depth_sums(pred, gt), depth_sums(pred, gt, weak_mask)
+        all_sums = s if all_sums is None else add_sums(all_sums, s)
+        weak_sums = w if weak_sums is None else add_sums(weak_sums, w)
+        parts.append(confidence_stats(pred, read_pfm(ws / "depth" / f"{stem}.conf.pfm"), gt, threshold))
+    depth, weak = depth_metrics(all_sums), depth_metrics(weak_sums)
     c = np.concatenate([p["conf"] for p in parts])
     ok = np.concatenate([p["correct"] for p in parts])
     above = sum(p["above"] for p in parts)
