@@ -355,16 +355,42 @@ class FusionConfig:
     occlusion_margin: float = 0.05
     """A source does not see a point whose depth there is this share behind the source's own depth."""
     max_reproj_error: float = 1.0
-    """Pixels: reference → source → reference reprojection error allowed."""
+    """Pixels: reference → source → reference reprojection error allowed, at a focal length of one
+    image width (``reproj_focal_scale``)."""
+    reproj_focal_scale: bool = True
+    """Scale the pixel limit by the reference's focal length / image width when above 1 (the same
+    angle for every lens; ``fusion.geometry.reproj_limit``). Fusion alone on the same depth maps, no
+    carving: dinoSR (f = 5.2 W) 38k → 383k points covering 0.62 → 0.97 of its silhouettes, the share
+    inside every silhouette 0.864 → 0.861; templeSR (f = 2.4 W) 108k → 251k, 0.73 → 0.83, inside
+    0.905 → 0.901 (OpenMVS on the same input: 333k / 0.97 / 0.90 and 155k / 0.77 / 0.95). The
+    held-out synthetic scenes (f = 0.9 W) are unchanged, Sceaux (1.0 W) nearly."""
     max_depth_error: float = 0.01
     """Relative depth difference allowed after the round trip."""
     conf_threshold: float = 0.5
     """Minimum network confidence (DTU papers use 0.8–0.9 with well-trained networks)."""
     num_sources: int = 10
     """Source views checked per reference (from scene.json, best first)."""
-    min_signal: float = 2.0
-    """Reference pixels whose 5x5 neighbourhood is nowhere brighter than this (grey levels 0–255, any
-    channel) are not fused: pure black carries no photometric signal (0: off)."""
+    min_signal: float = 16.0
+    """Reference pixels whose brightest channel is at most this (grey levels 0–255) are not fused:
+    underexposed pixels carry no reliable photometric signal (0: off). 16 (was 2 on a 5x5
+    neighbourhood, which fused a 2-px halo of the black cloth around templeSR's and dinoSR's objects):
+    points inside the temple's silhouettes 0.786 → 0.905, the dino's 0.794 → 0.864 (fusion alone on
+    the same depth maps); no pixel of a held-out synthetic photo is that dark."""
+    backdrop: str = "auto"
+    """Dark-backdrop carving (``fusion.backdrop``): points that land on the backdrop (pixels at or below
+    ``min_signal``, ``backdrop_margin`` px inside it) of any photo are removed — the visual hull of an
+    object shot on a black cloth. 'auto': when the median photo is at least ``backdrop_share`` that
+    dark; 'carve' (always); 'keep' (never)."""
+    backdrop_share: float = 0.3
+    """'auto' carving needs this share of the median photo's pixels at or below ``min_signal``
+    (templeSR 0.60, dinoSR 0.62; Sceaux 0.014, fountain-P11 0)."""
+    backdrop_margin: int = 3
+    """Pixels of the backdrop's edge that do not carve (silhouette tolerance). Fusion alone on the
+    same depth maps at a 1-px round trip, share inside every silhouette / silhouette pixels covered
+    (with ``reproj_focal_scale``, margin 3: templeSR 0.953 / 0.79, dinoSR 0.955 / 0.95): templeSR no carving
+    0.905 / 0.731, margin 2 0.966 / 0.688, 3 0.951 / 0.693, 5 0.936 / 0.699; dinoSR 0.864 / 0.661,
+    0.988 / 0.582, 0.962 / 0.590, 0.925 / 0.600 (part of the cover lost is the lit cloth, which the
+    grey > 20 silhouettes count as object)."""
     normal_radius: int = 3
     """Point normals from the reference depth map: central-difference half-width and σ of the
     Gaussian averaging of the tangents, in pixels (raw differences of noisy depths are useless)."""

@@ -93,15 +93,17 @@ def nearest_sources(centers: np.ndarray, k: int) -> list[list[int]]:
 
 def make_workspace(root: Path, num_views: int = 6, width: int = 80, height: int = 60, seed: int = 0,
                    noise: float = 0.0, num_sources: int = 10, depth_scale: float = 1.0,
-                   image_ext: str = ".png", arc: float = 120.0, spheres=SPHERES) -> Workspace:
+                   image_ext: str = ".png", arc: float = 120.0, spheres=SPHERES,
+                   focal: float = 0.9) -> Workspace:
     """A workspace with scene.json, images, exact (or noisy) depth and confidence maps.
 
     ``noise``: relative Gaussian depth noise; ``depth_scale``: depth maps at this share of the
-    image size (the images keep ``width`` x ``height``); ``arc``: azimuth span of the cameras.
+    image size (the images keep ``width`` x ``height``); ``arc``: azimuth span of the cameras;
+    ``focal``: focal length in image widths (0.9: a 58° field of view; 4.5: a telephoto like dinoSR's).
     """
     ws = Workspace(root)
     rng = np.random.default_rng(seed)
-    f = 0.9 * width
+    f = focal * width
     K = np.array([[f, 0, (width - 1) / 2], [0, f, (height - 1) / 2], [0, 0, 1]])
     cams = arc_cameras(num_views, seed=seed, arc=arc)
     centers = np.array([-E[:, :3].T @ E[:, 3] for E in cams])

@@ -107,6 +107,7 @@ def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path
     ``adapt`` > 0, ``selfsupervise`` (that many steps, the ``selfsup`` settings of ``sets``) on the
     scene first and depth from the adapted weights."""
     from patchrecon import depth, selfsup
+    from patchrecon import views as views_stage
     from patchrecon.cli.app import build_config
     from patchrecon.config import replace_path
 
@@ -122,6 +123,8 @@ def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path
         if not (target / "depth").is_dir() or not any((target / "depth").glob("*.depth.pfm")):
             shutil.rmtree(target, ignore_errors=True)
             shutil.copytree(ws, target, ignore=shutil.ignore_patterns("depth", "pseudo", "checkpoints"))
+            if any(s.startswith("views.") for s in sets):  # sources and depth ranges by these settings
+                views_stage.main(conf.views, target, overwrite=True)
             t0 = time.time()
             if adapt > 0:
                 selfsup.main(conf, target)
@@ -167,7 +170,7 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--fuse", action="store_true", help="also fuse and score the cloud (F@1/2/5)")
     p.add_argument("--textures", type=Path, default=None, help="photo folder of the photo presets")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
-                   help="depth/fusion config override for every checkpoint (repeatable)")
+                   help="views/depth/fusion config override for every checkpoint (repeatable)")
     args = p.parse_args(argv)
     setup_logging(False)
     clash = set(args.seeds) & set(TRAIN_SEEDS)

@@ -325,12 +325,82 @@ def test_validated_depth_maps_are_the_kept_pixels_with_their_support(tmp_path):
 def test_black_pixels_carry_no_signal_and_are_not_fused(tmp_path):
     import cv2
 
+    from patchrecon.fusion.store import MapStore
+    from patchrecon.scene import Scene
+
     ws = _plane(tmp_path)
     path = ws.images / "view_000.png"
     img = cv2.imread(str(path))
     img[:, :40] = 0  # the left half of the reference is underexposed: pure black
+    img[:, 40:44] = 10  # and a dim band beside it, above 2 grey levels but not above 16
     cv2.imwrite(str(path), img)
-    shares = {lvl: _fuse(ws, min_consistent_views=2, min_signal=lvl)[1]["kept_share"]["view_000"]
-              for lvl in (0, 2)}
-    # the black half loses its points except within the 5x5 window of the lit half (2 columns)
-    assert shares[0] > 0.85 and abs(shares[2] - shares[0] * 42 / 80) < 0.05, shares  # observed 0.89, 0.42
+    scene = Scene.from_json(ws.scene_json)
+    kept = {lvl: fusion.fuse_view(MapStore(ws, scene), 0, scene.views[0].sources,
+                                  FusionConfig(min_consistent_views=2, min_signal=lvl))[1].reshape(60, 80)
+            for lvl in (0, 2, 16)}
+    assert kept[0][:, :40].mean() > 0.85  # the depth maps are fine there: without the rule it is fused
+    assert not kept[2][:, :40].any() and (kept[2][:, 40:] == kept[0][:, 40:]).all()  # the pixel's own level
+    assert not kept[16][:, :44].any() and (kept[16][:, 44:] == kept[0][:, 44:]).all()
+
+def test_round_trip_limit_is_an_angle_so_a_telephoto_keeps_what_a_normal_lens_keeps(tmp_path):
+    from patchrecon.fusion.store import MapStore
+    from patchrecon.scene import Scene
+
+    kept, err = {}, {}
+    for focal in (0.9, 4.5):  # the same relative depth noise, a 58° lens and a telephoto (dinoSR: 5.2)
+        ws = bench.make_workspace(tmp_path / f"f{focal}", 6, 80, 60, arc=120, spheres=(), noise=0.005,
+                                  focal=focal)
+        scene = Scene.from_json(ws.scene_json)
+        for scale in (False, True):
+            conf = FusionConfig(min_consistent_views=2, reproj_focal_scale=scale)
+            cloud, mask = fusion.fuse_view(MapStore(ws, scene), 0, scene.views[0].sources, conf)
+            kept[focal, scale] = mask.mean()
+            err[focal, scale] = np.median(bench.surface_distance(cloud.xyz, ()))
+    assert kept[0.9, False] == kept[0.9, True]  # f < W: the limit stays 1 px
+    # at a fixed 1 px the telephoto loses pixels a 58° lens keeps (observed 0.57 vs 0.82); scaled to
+    # the same angle (4.5 px) it keeps nearly as much (0.73), and its points are no less accurate
+    assert kept[4.5, False] < kept[0.9, True] - 0.15 and kept[4.5, True] > kept[4.5, False] + 0.1
+    assert err[4.5, True] < 1.1 * err[4.5, False]
+
+
+def test_points_on_a_dark_backdrop_are_carved_when_the_photos_have_one(tmp_path):
+    import cv2
+
+    from patchrecon.evaluation.masks import project_pixels
+    from patchrecon.scene import Scene
+
+    def darken(ws, columns):
+        for path in ws.images.iterdir():
+            img = cv2.imread(str(path))
+            img[:, :columns] = 0  # the black cloth: the left of every photo
+            cv2.imwrite(str(path), img)
+
+    ws = _plane(tmp_path, noise=0.002)
+    darken(ws, 32)  # 40 % of every photo
+    keep, keep_info = _fuse(ws, min_consistent_views=2, backdrop="keep")
+    carve, info = _fuse(ws, min_consistent_views=2)
+    assert not keep_info["backdrop"]["carving"] and info["backdrop"] == {
+        "mode": "auto", "dark_share": 0.4, "carving": True}
+    views = Scene.from_json(ws.scene_json).views
+
+    def on_backdrop(xyz, margin=3):
+        hit = np.zeros(len(xyz), bool)
+        for v in views:
+            inside, _, col, _ = project_pixels(xyz, v, v.height, v.width)
+            hit |= inside & (col < 32 - margin)  # deep inside the black columns
+        return hit
+
+    lands = on_backdrop(keep["xyz"])
+    assert lands.mean() > 0.05  # lit pixels of one photo fall on another's cloth (observed 0.08)
+    assert not on_backdrop(carve["xyz"]).any() and info["backdrop_carved"] > 0
+    assert len(carve["xyz"]) >= (~lands).sum()  # nothing else is removed (the edge band stays)
+    # a few dark pixels are not a backdrop: nothing is carved
+    ws2 = _plane(tmp_path / "b", noise=0.002)
+    darken(ws2, 8)
+    _, info2 = _fuse(ws2, min_consistent_views=2)
+    assert not info2["backdrop"]["carving"] and info2["backdrop_carved"] == 0
+
+
+def test_unknown_backdrop_mode_is_one_line(tmp_path):
+    with pytest.raises(PatchreconError, match="fusion.backdrop must be one of auto, carve, keep"):
+        _fuse(_plane(tmp_path), backdrop="off")

@@ -12,7 +12,8 @@ One point per surface element (``merge``): the source pixels that agree with a k
 merged into its point — depth, colour (from each view's image) and normal (from each view's depth
 map, ``patchrecon.normals``, in the world, facing the cameras) averaged, the number of views kept as
 the PLY property ``views`` — and are not fused again when their own view is the reference. Then
-optional voxel merging and statistical outlier removal (``fusion.merge``).
+optional voxel merging, the carving of points that land on a dark backdrop (``fusion.backdrop``:
+objects shot on a black cloth) and statistical outlier removal (``fusion.merge``).
 
 Each reference is fused on its own (``fusion.view``, a task of ``patchrecon.executor``: local or
 Ray); the merging of the references' points into one point per surface runs on the driver in the
@@ -24,6 +25,7 @@ are finished and appended to the PLY.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from pathlib import Path
 
 import numpy as np
@@ -37,6 +39,7 @@ from ..log import console, logger
 from ..scene import Scene
 from ..utils import timed
 from ..workspace import Workspace
+from . import backdrop
 from .geometry import relative_pose, sample_bilinear
 from .merge import Cloud, cloud_writer, remove_outliers, voxel_merge
 from .parts import Merging
@@ -97,9 +100,11 @@ def fuse_scene(scene: Scene, ws: Workspace, conf: FusionConfig, out: Path,
     The references run as tasks of ``executor`` (``view.fuse_task``); their parts are merged here in
     the plan's order, cluster by cluster (``FusionConfig.cluster_views``), each cluster finished and
     appended to ``out`` before the next. A part whose worker died is recomputed here."""
-    plan, missing = plan_views(scene, MapStore(ws, scene), conf)
+    store = MapStore(ws, scene, capacity=2)
+    plan, missing = plan_views(scene, store, conf)
     clusters = cluster_views(plan, conf.cluster_views)
     job, merging, totals = FusionJob(ws, scene, conf), Merging(conf.merge), _Totals()
+    carving = _backdrop(store, sorted(plan), conf, totals)
     items = [(i, plan[i]) for cluster in clusters for i in cluster]
     with open_executor(executor) as ex, cloud_writer(out) as writer, \
             Progress(console=console, transient=True) as bar:
@@ -114,12 +119,12 @@ def fuse_scene(scene: Scene, ws: Workspace, conf: FusionConfig, out: Path,
                 totals.note(part)
                 parts.append(cloud)
                 bar.advance(task)
-            cloud, stats = finish_cloud(Cloud.concat(parts), conf)
+            cloud, stats = finish_cloud(Cloud.concat(parts), conf, carving)
             totals.add(stats, cloud)
             writer.append_cloud(cloud)
     _warn_fallbacks(totals)
-    return {**totals.summary(), "views_fused": len(plan), "views_missing": missing,
-            "clusters": len(clusters), "executor": ex.name,
+    return {**totals.summary(), "backdrop": totals.backdrop, "views_fused": len(plan),
+            "views_missing": missing, "clusters": len(clusters), "executor": ex.name,
             "views_without_confidence": totals.no_confidence, "kept_share": totals.shares}
 
 
@@ -135,7 +140,9 @@ class _Totals:
     """What the clusters add up to (counts for the summary, per-view shares, missing maps)."""
 
     def __init__(self) -> None:
-        self.counts = {"points": 0, "points_fused": 0, "points_after_voxel": 0, "outliers_removed": 0}
+        self.counts = {"points": 0, "points_fused": 0, "points_after_voxel": 0, "backdrop_carved": 0,
+                       "outliers_removed": 0}
+        self.backdrop: dict = {}
         self.views_sum = 0
         self.shares: dict[str, float] = {}
         self.no_confidence: list[str] = []
@@ -155,13 +162,37 @@ class _Totals:
         return {**self.counts, "mean_views_per_point": round(float(mean), 2)}
 
 
-def finish_cloud(cloud: Cloud, conf: FusionConfig) -> tuple[Cloud, dict]:
-    """Voxel merging and outlier removal of the fused points → (cloud, counts for the summary)."""
+def finish_cloud(cloud: Cloud, conf: FusionConfig,
+                 carving: Callable[[Cloud], tuple[Cloud, int]] | None = None) -> tuple[Cloud, dict]:
+    """Voxel merging, backdrop carving (``carving``: cloud → (kept, removed)) and outlier removal of
+    the fused points → (cloud, counts for the summary)."""
     fused = len(cloud)
     cloud = voxel_merge(cloud, conf.voxel_size)
     merged = len(cloud)
+    cloud, carved = carving(cloud) if carving else (cloud, 0)
     cloud, outliers = remove_outliers(cloud, conf.outlier_neighbors, conf.outlier_std)
-    return cloud, {"points_fused": fused, "points_after_voxel": merged, "outliers_removed": outliers}
+    return cloud, {"points_fused": fused, "points_after_voxel": merged, "backdrop_carved": carved,
+                   "outliers_removed": outliers}
+
+
+BACKDROP_MODES = ("auto", "carve", "keep")
+
+
+def _backdrop(store: MapStore, views: list[int], conf: FusionConfig,
+              totals: _Totals) -> Callable[[Cloud], tuple[Cloud, int]] | None:
+    """The carving of the points on a dark backdrop when ``conf.backdrop`` asks for it (or 'auto'
+    finds one in the photos); its verdict goes into the summary."""
+    if conf.backdrop not in BACKDROP_MODES:
+        raise PatchreconError(f"fusion.backdrop must be one of {', '.join(BACKDROP_MODES)}, "
+                              f"not {conf.backdrop!r}")
+    found, share = backdrop.detect(store, views, conf.min_signal, conf.backdrop_share)
+    on = conf.backdrop == "carve" or (conf.backdrop == "auto" and found)
+    totals.backdrop = {"mode": conf.backdrop, "dark_share": round(share, 4), "carving": on}
+    if on:
+        logger.info("dark backdrop in the photos (median %.0f %% of the pixels at or below %g): points "
+                    "landing on it are carved", 100 * share, conf.min_signal)
+        return lambda cloud: backdrop.carve(cloud, store, views, conf.min_signal, conf.backdrop_margin)
+    return None
 
 
 def _warn_fallbacks(totals: _Totals) -> None:
@@ -205,9 +236,9 @@ def main(conf: FusionConfig, ws: Path, overwrite: bool = False,
     with timed() as info:
         stats = fuse_scene(scene, ws, conf, ws.fused_ply, executor)
     shares = list(stats["kept_share"].values())
-    logger.info("fused %d points from %d views (mean covered share %.2f, %d outliers removed) in %.1f s",
-                stats["points"], stats["views_fused"], float(np.mean(shares)), stats["outliers_removed"],
-                info["seconds"])
+    logger.info("fused %d points from %d views (mean covered share %.2f, %d on the backdrop and %d outliers "
+                "removed) in %.1f s", stats["points"], stats["views_fused"], float(np.mean(shares)),
+                stats["backdrop_carved"], stats["outliers_removed"], info["seconds"])
     hint = sparse_hint(shares, min_views(conf))
     if hint:
         logger.warning(hint)
@@ -224,4 +255,6 @@ def _thresholds(conf: FusionConfig) -> dict:
             "angles": [conf.adaptive_angle, conf.adaptive_seen_angle],
             "max_reproj_error": conf.max_reproj_error, "max_depth_error": conf.max_depth_error,
             "conf_threshold": conf.conf_threshold, "num_sources": conf.num_sources, "merge": conf.merge,
-            "voxel_size": conf.voxel_size, "outliers": [conf.outlier_neighbors, conf.outlier_std]}
+            "voxel_size": conf.voxel_size, "outliers": [conf.outlier_neighbors, conf.outlier_std],
+            "min_signal": conf.min_signal,
+            "backdrop": [conf.backdrop, conf.backdrop_share, conf.backdrop_margin]}

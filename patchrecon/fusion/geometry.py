@@ -153,6 +153,24 @@ class RoundTrip:
     the source centres (a small angle makes agreement weak evidence)."""
 
 
+def reproj_limit(max_reproj_error: float, K: np.ndarray, width: int, focal_scale: bool = True) -> float:
+    """The round trip's pixel limit of a reference with intrinsics K at ``width`` px: ``max_reproj_error``
+    is meant at a focal length of one image width (a 53° field of view); a longer focal length
+    (telephoto: templeSR f ≈ 2.4 W, dinoSR 5.2 W) allows proportionally more pixels, so the limit is
+    the same angle — one pixel there is a depth error of 0.08 % on dinoSR's 22° ring baseline, far
+    below the 1 % the depth test allows. Never below ``max_reproj_error``.
+
+    Example:
+        >>> reproj_limit(1.0, np.array([[1280., 0, 320], [0, 1280, 240], [0, 0, 1]]), 640)
+        2.0
+        >>> reproj_limit(1.0, np.array([[500., 0, 320], [0, 500, 240], [0, 0, 1]]), 640)
+        1.0
+    """
+    if not focal_scale:
+        return float(max_reproj_error)
+    return float(max_reproj_error * max(1.0, abs(float(K[0, 0])) / width))
+
+
 def round_trip(P_ref: np.ndarray, u_ref: np.ndarray, v_ref: np.ndarray, K_ref: np.ndarray, src: Source,
                max_reproj_error: float, max_depth_error: float, occlusion_margin: float = 0.05) -> RoundTrip:
     """Reference → source → reference for N reference points P_ref (3, N) at pixels u_ref, v_ref (N,)."""

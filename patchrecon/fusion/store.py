@@ -78,15 +78,13 @@ class MapStore:
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).reshape(-1, 3)
 
     def has_signal(self, i: int, level: float) -> np.ndarray:
-        """(H·W,) bool: some pixel of the 5x5 neighbourhood is brighter than ``level`` grey levels in
-        some channel (0: every pixel). Black, underexposed pixels carry no photometric signal: their
-        depth is the network's guess from context (the black cloth behind templeSR and dinoSR)."""
+        """(H·W,) bool: the pixel's brightest channel is above ``level`` grey levels (0: every pixel).
+        Underexposed pixels carry no reliable photometric signal: their depth is the network's guess
+        from context (the black cloth behind templeSR and dinoSR, and the object's edge against it)."""
         rgb = self.colors(i)
         if level <= 0:
             return np.ones(len(rgb), bool)
-        h, w = self.depth(i).shape
-        peak = cv2.dilate(rgb.max(axis=1).reshape(h, w), np.ones((5, 5), np.uint8))
-        return peak.reshape(-1) > level
+        return rgb.max(axis=1) > level
 
     def normals(self, i: int) -> np.ndarray:
         """(H·W, 3) float32 world normals from the depth map, facing the camera; 0 where undefined."""

@@ -9,14 +9,14 @@ own round trips, so this gives exactly the points the one-pass sequential loop g
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 
 import numpy as np
 
 from ..config import FusionConfig
 from ..scene import Scene, View
 from ..workspace import Workspace
-from .geometry import Source, reference_points, relative_pose, round_trip, sample_colors
+from .geometry import Source, reference_points, relative_pose, reproj_limit, round_trip, sample_colors
 from .merge import Cloud
 from .rules import get_rule
 from .store import MapStore, view_K
@@ -85,10 +85,10 @@ def _fuse_chunk(store: MapStore, i: int, K: np.ndarray, depth: np.ndarray, idx: 
                 sources: list[Source], conf: FusionConfig) -> tuple[Cloud, np.ndarray, list[Mark]]:
     """The kept points among the reference pixels ``idx`` (N,), their flat indices, their marks."""
     u, v, P = reference_points(depth, K, idx)
-    trips = [round_trip(P, u, v, K, s, conf.max_reproj_error, conf.max_depth_error, conf.occlusion_margin)
-             for s in sources]
+    limit = reproj_limit(conf.max_reproj_error, K, depth.shape[1], conf.reproj_focal_scale)
+    trips = [round_trip(P, u, v, K, s, limit, conf.max_depth_error, conf.occlusion_margin) for s in sources]
     if trips:
-        keep, agree = get_rule(conf)(trips, conf)
+        keep, agree = get_rule(conf)(trips, replace(conf, max_reproj_error=limit))
     else:
         keep, agree = np.zeros(len(idx), bool), np.zeros((0, len(idx)), bool)
     agree = agree[:, keep]
