@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import importlib.util
 import os
+import secrets
 import shutil
 import socket
 import subprocess
@@ -132,10 +133,17 @@ def _cluster_processes(temp: str) -> list[psutil.Process]:
 @pytest.fixture(scope="module")
 def ray_cluster():
     """`ray start --head` on 127.0.0.1 with 2 CPUs and a 200 MB object store; yields (address, its
-    session folder); afterwards every process of it is stopped and none may remain."""
+    session folder); afterwards every process of it is stopped and none may remain. Recent Rays (2.61)
+    start clusters with token authentication: the cluster and this process (its driver) share a token
+    in the session folder through RAY_AUTH_TOKEN_PATH (older Rays ignore it)."""
     if not HAVE_RAY:
         pytest.skip("Ray is not installed: pip install 'patchrecon[distributed]'")
     temp = tempfile.mkdtemp(prefix="prt-", dir="/tmp")  # short: Ray's socket paths
+    token = Path(temp) / "auth_token"
+    token.write_text(secrets.token_hex(32))
+    token.chmod(0o600)
+    saved = os.environ.get("RAY_AUTH_TOKEN_PATH")
+    os.environ["RAY_AUTH_TOKEN_PATH"] = str(token)
     port = _free_port()
     cmd = [str(Path(sys.executable).parent / "ray"), "start", "--head", "--node-ip-address", "127.0.0.1",
            "--port", str(port), "--num-cpus", "2", "--object-store-memory", str(200 << 20),
@@ -145,6 +153,10 @@ def ray_cluster():
         subprocess.run(cmd, check=True, capture_output=True, env=env, timeout=180)
         yield f"127.0.0.1:{port}", temp
     finally:
+        if saved is None:
+            os.environ.pop("RAY_AUTH_TOKEN_PATH", None)
+        else:
+            os.environ["RAY_AUTH_TOKEN_PATH"] = saved
         procs = _cluster_processes(temp)
         for p in procs:
             try:
