@@ -112,7 +112,10 @@ class ViewsConfig:
     points, and a range from the points alone starts behind it. Off by default: on Sceaux (near end
     7.3 → 4.5) the fused cloud covered less of the photos' lower third (0.41 → 0.39, confidence
     filter off), the wider range coarsening the hypotheses; held-out synthetic abs-rel improved
-    (weak 0.146 → 0.108) while F@2 moved by ±0.006."""
+    (weak 0.146 → 0.108) while F@2 moved by ±0.006. Rerun 2026-12-15 (confidence filter on, default
+    fusion): 1.51M points covering 0.410 → 1.34M / 0.381; the ground's depth stays wrong (nearer than
+    the facade's base, farther at the bottom rows): fronto-parallel sweeps do not find a surface
+    seen at this grazing angle."""
     max_depth_ratio: float = 10.0
     """``ground_near`` lowers the near end at most to far / this."""
 
@@ -137,6 +140,17 @@ class ModelConfig:
     """Channels-last 2D/3D layouts (what oneDNN's fast CPU convolutions want)."""
     compile_taps: bool = True
     """torch.compile the cost-volume sampling arithmetic on large CPU sweeps (3–4× faster; falls back)."""
+    depth_spacing: str = "linear"
+    """The first sweep's hypotheses evenly spaced in 'linear' depth, in 'inverse' depth (fine near,
+    coarse far), or 'auto': inverse where depth_max ≥ ``inverse_depth_ratio`` × depth_min
+    (``models/spacing.py``). Linear by default: held out (seeds 951, 8 presets, shipped weights)
+    'auto' moved F@2 0.2953 → 0.2982 and abs-rel 0.061 → 0.054 (orbit ranges are 3–4.5× wide,
+    facades < 3×), but on Sceaux — the wide outdoor range it is meant for — it lost points: one
+    view switched, 1.51M → 1.46M points at the same lower-third coverage (0.410); with the ground
+    in the ranges (``views.ground_near``, 4×) 1.34M / 0.381 → 0.85M / 0.265, the facade's dark
+    windows drawn to the many near planes."""
+    inverse_depth_ratio: float = 3.0
+    """'auto' spacing sweeps in inverse depth from this far / near ratio of a view's range."""
 
 
 @dataclass

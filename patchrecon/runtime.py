@@ -8,7 +8,7 @@ default), ``'none'`` (random init) or a checkpoint path.
 from __future__ import annotations
 
 import contextlib
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import torch
@@ -56,6 +56,10 @@ def autocast(device: torch.device, enabled: bool) -> contextlib.AbstractContextM
 DEFAULT_WEIGHTS = Path(__file__).parent / "weights" / "default.pt"
 """The checkpoint shipped in the package (trained by pipelines/pretrain.py)."""
 
+RUNTIME_FIELDS = ("cost_chunk_mb", "channels_last", "compile_taps", "depth_spacing", "inverse_depth_ratio")
+"""ModelConfig fields that the configuration sets even for a checkpoint's network (no weight depends
+on them): a user's ``--set model.depth_spacing=linear`` applies to the shipped weights too."""
+
 
 @dataclass
 class Weights:
@@ -70,7 +74,9 @@ class Weights:
 
 def load_weights(spec: str, model_conf: ModelConfig, ws_checkpoints: Path | None = None) -> Weights:
     """Resolve a weights spec. A checkpoint's own ModelConfig wins (it fixes the architecture), but its
-    backbone must be the configured one; a corrupt or foreign file raises PatchreconError naming it.
+    backbone must be the configured one, and the fields of ``RUNTIME_FIELDS`` (how it runs here: memory,
+    layouts, where the hypotheses lie) come from ``model_conf``; a corrupt or foreign file raises
+    PatchreconError naming it.
 
     ``'adapted'`` uses ``ws_checkpoints/adapted.pt`` when present, else ``'default'``; ``'default'`` the
     shipped checkpoint, else random init with a note (and one warning).
@@ -93,5 +99,6 @@ def load_weights(spec: str, model_conf: ModelConfig, ws_checkpoints: Path | None
     if saved.backbone != model_conf.backbone:
         raise PatchreconError(f"checkpoint {spec} holds a '{saved.backbone}' network, the config asks for "
                               f"'{model_conf.backbone}' (set model.backbone or pick other weights)")
-    model, _ = load_checkpoint(Path(spec))
-    return Weights(model, saved, spec)
+    conf = replace(saved, **{f: getattr(model_conf, f) for f in RUNTIME_FIELDS})
+    model, _ = load_checkpoint(Path(spec), conf)
+    return Weights(model, conf, spec)

@@ -9,7 +9,14 @@ import torch
 
 from patchrecon.config import ModelConfig
 from patchrecon.errors import PatchreconError
-from patchrecon.models import BACKBONES, build_model, load_checkpoint, pad_to_multiple, save_checkpoint
+from patchrecon.models import (
+    BACKBONES,
+    build_model,
+    load_checkpoint,
+    pad_to_multiple,
+    save_checkpoint,
+    spacing,
+)
 from patchrecon.models.casmvsnet import base_interval, cascade_hypotheses
 from patchrecon.models.costvolume import variance_volume
 from patchrecon.models.modules import confidence_sum4
@@ -108,17 +115,23 @@ def test_base_interval_covers_range_like_dtu():
     assert base_interval(torch.tensor([425.0]), torch.tensor([905.0]), 48, 4.0).item() == pytest.approx(2.5)
 
 
-def test_network_stage_hypotheses_follow_previous_depth():
-    model = build_model(ModelConfig(**TINY)).eval()
+def _spy_stages(model) -> list:
+    """Replace ``model.stage`` by a wrapper recording (hyps, depth) of every stage it runs."""
     seen = []
     orig = model.stage
 
-    def spy(feats, K_ref, K_src, T, hyps, reg):
-        out = orig(feats, K_ref, K_src, T, hyps, reg)
+    def spy(feats, K_ref, K_src, T, hyps, reg, inverse):
+        out = orig(feats, K_ref, K_src, T, hyps, reg, inverse)
         seen.append((hyps, out["depth"]))
         return out
 
     model.stage = spy
+    return seen
+
+
+def test_network_stage_hypotheses_follow_previous_depth():
+    model = build_model(ModelConfig(**TINY)).eval()
+    seen = _spy_stages(model)
     with torch.inference_mode():
         model(*_inputs(V=3, H=64, W=64))
     (h1, d1), (h2, d2), (h3, _) = seen
@@ -247,3 +260,68 @@ def test_fused_inference_volume_equals_training_volume_on_a_large_sweep():
     trainable = [feature_table(f.clone().requires_grad_()) for f in feats[1:]]
     plain = variance_volume(feats[0], trainable, taps, hyps, 64)
     assert fasttaps._STATE["enabled"] and torch.allclose(fused, plain.detach(), atol=1e-5)
+
+
+def test_inverse_sweep_is_even_in_inverse_depth_and_increasing():
+    planes = spacing.sweep_planes(torch.tensor([2.0, 2.0]), torch.tensor([20.0, 20.0]), 9,
+                                  torch.tensor([True, False]))
+    inv, lin = planes
+    assert inv[0].item() == pytest.approx(2.0) and inv[-1].item() == pytest.approx(20.0)
+    assert torch.all(inv[1:] > inv[:-1])
+    steps = (1.0 / inv[:-1]) - (1.0 / inv[1:])
+    assert torch.allclose(steps, torch.full_like(steps, (0.5 - 0.05) / 8), atol=1e-6)
+    assert torch.allclose(lin, torch.linspace(2.0, 20.0, 9))
+    # a 10x range: the nearest step 0.25 and the farthest 10.6, where linear steps are all 2.25
+    assert (inv[1] - inv[0]).item() < 0.26 and (inv[-1] - inv[-2]).item() > 10.0
+
+
+def test_inverse_regression_is_taken_in_inverse_depth():
+    hyps = torch.tensor([2.0, 4.0])
+    prob = torch.tensor([0.5, 0.5]).view(1, 2, 1, 1)
+    both = torch.cat([prob, prob])
+    d = spacing.regress(both, hyps.expand(2, 2), torch.tensor([True, False]))
+    assert d[0].item() == pytest.approx(1 / (0.5 / 2 + 0.5 / 4))  # 2.667, the harmonic mean
+    assert d[1].item() == pytest.approx(3.0)
+    onehot = torch.tensor([0.0, 1.0]).view(1, 2, 1, 1)
+    assert spacing.regress(onehot, hyps[None], torch.tensor([True])).item() == pytest.approx(4.0)
+
+
+def test_auto_spacing_sweeps_wide_ranges_in_inverse_depth_and_leaves_narrow_ones_alone():
+    assert ModelConfig().depth_spacing == "linear"
+    conf = ModelConfig(**TINY, depth_spacing="auto")
+    assert conf.inverse_depth_ratio == 3.0
+    images, K, E, _, _ = _inputs(V=3, H=64, W=64)
+    model = build_model(conf).eval()
+    seen = _spy_stages(model)
+    with torch.inference_mode():
+        out = model(images, K, E, torch.tensor([2.0]), torch.tensor([20.0]))
+    (h1, d1), (h2, _), _ = seen
+    assert torch.allclose(1.0 / h1[0, :, 0, 0], torch.linspace(0.5, 0.05, 8), atol=1e-6)
+    # stage 1's soft-argmax is taken in inverse depth: between the nearest and farthest planes
+    assert (d1 >= 2.0 - 1e-4).all() and (d1 <= 20.0 + 1e-4).all()
+    # the finer stages search around it in depth, as after a linear sweep: 8 samples spanning 8 γ,
+    # γ = ratio 2 × 1.06 × the base interval 18 / (8 · 4)
+    steps = h2[:, 1:] - h2[:, :-1]
+    assert torch.allclose(steps, torch.full_like(steps, 8 / 7 * 2 * 1.06 * 18.0 / 32), atol=1e-4)
+    assert torch.isfinite(out["depth"]).all() and (out["depth"] >= 1.0).all()
+    # a DTU-like range (far / near 2.2) is swept as before: the same output as 'linear'
+    linear = build_model(ModelConfig(**TINY, depth_spacing="linear")).eval()
+    linear.load_state_dict(model.state_dict())
+    with torch.inference_mode():
+        a = model(images, K, E, torch.tensor([425.0]), torch.tensor([935.0]))["depth"]
+        b = linear(images, K, E, torch.tensor([425.0]), torch.tensor([935.0]))["depth"]
+    assert torch.equal(a, b)
+    with pytest.raises(PatchreconError, match="depth_spacing"):
+        build_model(ModelConfig(**TINY, depth_spacing="log")).eval()(images, K, E, torch.tensor([2.0]),
+                                                                      torch.tensor([4.0]))
+
+
+def test_mvsnet_sweeps_in_inverse_depth_when_asked():
+    model = build_model(ModelConfig(backbone="mvsnet", **TINY, depth_spacing="inverse")).eval()
+    seen = _spy_stages(model)
+    images, K, E, _, _ = _inputs(V=3, H=64, W=64)
+    with torch.inference_mode():
+        out = model(images, K, E, torch.tensor([2.0]), torch.tensor([20.0]))
+    (h1, d1), = seen
+    assert torch.allclose(1.0 / h1[0, :, 0, 0], torch.linspace(0.5, 0.05, 8), atol=1e-6)
+    assert (d1 >= 2.0 - 1e-4).all() and (d1 <= 20.0 + 1e-4).all() and torch.isfinite(out["depth"]).all()

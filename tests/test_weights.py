@@ -132,3 +132,14 @@ def test_default_checkpoint_beats_random_init_in_bf16_and_on_the_compiled_path(t
     for name, v in scores.items():
         assert v >= 0.3 and v >= 3 * random, (name, v, random)
         assert abs(v - fp32) < 0.03, (name, v, fp32)
+
+
+def test_the_configured_runtime_fields_apply_to_a_checkpoints_network():
+    """The checkpoint fixes the architecture; how it runs (here: the hypothesis spacing) is the user's."""
+    shipped = load_weights("default", ModelConfig())
+    asked = load_weights("default", ModelConfig(depth_spacing="inverse", inverse_depth_ratio=7.0,
+                                                num_depths=(8, 8, 8)))
+    assert asked.model.conf.depth_spacing == "inverse" and asked.model_conf.inverse_depth_ratio == 7.0
+    assert asked.model_conf.num_depths == shipped.model_conf.num_depths != (8, 8, 8)  # the checkpoint's
+    sd_a, sd_b = asked.model.state_dict(), shipped.model.state_dict()
+    assert all(torch.equal(sd_a[k], sd_b[k]) for k in sd_b)

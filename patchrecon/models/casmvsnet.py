@@ -4,6 +4,9 @@ Stage k (scale 1/4, 1/2, 1 for three stages) sweeps ``num_depths[k]`` hypotheses
 [depth_min, depth_max] uniformly; stage k > 1 samples per pixel around the up-sampled, detached
 previous depth: [d − n_k·γ_k/2, d + n_k·γ_k/2] (n_k samples, ends included), γ_k = ratio_k ×
 interval_scale × base interval, the window shifted up where it would reach below a positive floor.
+A sample whose range is wide (``spacing``) sweeps stage 1 evenly in inverse depth — fine near the
+camera, coarse far away — and the finer stages search around it as above, in depth: their steps
+(and so the final precision) are those of an evenly spaced sweep.
 Inputs / outputs: see ``mvsnet`` (any H, W; padded to 32 inside and cropped back).
 """
 
@@ -15,8 +18,9 @@ import torch.nn.functional as F
 
 from ..config import ModelConfig
 from ..errors import PatchreconError
+from . import spacing
 from .modules import FPN, CostRegNet, to_channels_last
-from .mvsnet import MVSBase, prepare_inputs, uniform_hypotheses
+from .mvsnet import MVSBase, prepare_inputs
 from .warping import scale_intrinsics
 
 MIN_DEPTH_FRACTION = 0.5
@@ -79,13 +83,14 @@ class CascadeMVSNet(MVSBase):
         feats = self.view_features(self.features, inp.images)
         interval = base_interval(inp.depth_min, inp.depth_max, conf.num_depths[0], conf.interval_ratios[0])
         floor = MIN_DEPTH_FRACTION * inp.depth_min
+        inverse = spacing.inverse_mask(conf, inp.depth_min, inp.depth_max)
         stages, prev = [], None
         for k, scale in enumerate(self.scales):
             h, w = feats[k][0].shape[-2:]
-            hyps = self.hypotheses(k, prev, inp, interval, floor, (h, w))
+            hyps = self.hypotheses(k, prev, inp, interval, floor, (h, w), inverse)
             Ks = scale_intrinsics(inp.K, scale)
             out = self.stage(feats[k], Ks[:, 0], [Ks[:, v] for v in range(1, Ks.shape[1])], inp.src_from_ref,
-                             hyps, self.regs[k])
+                             hyps, self.regs[k], inverse if k == 0 else torch.zeros_like(inverse))
             prev = out["depth"]
             stages.append({"depth": self.crop(out["depth"], inp.size, scale),
                            "confidence": self.crop(out["confidence"], inp.size, scale), "scale": scale})
@@ -97,11 +102,12 @@ class CascadeMVSNet(MVSBase):
         return {"depth": self.crop(depth, inp.size, 1.0), "confidence": self.crop(confidence, inp.size, 1.0),
                 "stages": stages}
 
-    def hypotheses(self, k, prev, inp, interval, floor, size) -> torch.Tensor:
-        """(B, n_k, h, w): uniform planes for stage 0, else around the detached up-sampled ``prev``."""
+    def hypotheses(self, k, prev, inp, interval, floor, size, inverse) -> torch.Tensor:
+        """(B, n_k, h, w): planes over the range for stage 0 (in inverse depth where ``inverse`` (B,)),
+        else around the detached up-sampled ``prev``."""
         n = self.conf.num_depths[k]
         if k == 0:
-            planes = uniform_hypotheses(inp.depth_min, inp.depth_max, n)
+            planes = spacing.sweep_planes(inp.depth_min, inp.depth_max, n, inverse)
             return planes[:, :, None, None].expand(-1, -1, *size)
         up = F.interpolate(prev.detach()[:, None], size=size, mode="bilinear", align_corners=False)[:, 0]
         gamma = self.conf.interval_ratios[k] * self.conf.interval_scale * interval

@@ -223,19 +223,6 @@ class CostRegNet(nn.Module):
         return run_conv(self.prob, y)[:, 0, :D, :H, :W]
 
 
-def depth_regression(prob: torch.Tensor, hyps: torch.Tensor) -> torch.Tensor:
-    """Soft-argmax depth Σ_d P(d)·d.
-
-    Args:
-        prob: (B, D, H, W) softmax over D; hyps: (B, D, H, W) or (B, D).
-    Returns:
-        (B, H, W).
-    """
-    if hyps.dim() == 2:
-        hyps = hyps[:, :, None, None]
-    return (prob * hyps).sum(1)
-
-
 def confidence_sum4(prob: torch.Tensor) -> torch.Tensor:
     """MVSNet photometric confidence: P summed over the 4 hypotheses around the expected index.
 

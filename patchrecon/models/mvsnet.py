@@ -21,13 +21,12 @@ import torch.nn.functional as F
 
 from ..config import ModelConfig
 from ..errors import PatchreconError
-from . import fasttaps
+from . import fasttaps, spacing
 from .costvolume import rows_for_budget, variance_volume
 from .modules import (
     CostRegNet,
     FeatureNet,
     confidence_sum4,
-    depth_regression,
     pad_to_multiple,
     standardize_images,
     to_channels_last,
@@ -101,12 +100,14 @@ class MVSBase(nn.Module):
                 per_stage[k].append(f)
         return per_stage
 
-    def stage(self, feats, K_ref, K_src, T, hyps, reg: nn.Module) -> dict:
+    def stage(self, feats, K_ref, K_src, T, hyps, reg: nn.Module, inverse: torch.Tensor) -> dict:
         """One plane sweep: variance volume → 3D U-Net → softmax → depth and confidence.
 
         Args:
             feats: V tensors (B, C, h, w), reference first; K_ref / K_src[i] (B, 3, 3) at (h, w).
-            T: V−1 src_from_ref (B, 4, 4); hyps: (B, D, h, w).
+            T: V−1 src_from_ref (B, 4, 4); hyps: (B, D, h, w), increasing in depth along D;
+            inverse: (B,) bool, the samples whose hypotheses are spaced in inverse depth (their
+            soft-argmax is taken in inverse depth, ``spacing.regress``).
         Returns:
             {"depth" (B, h, w), "confidence" (B, h, w), "prob" (B, D, h, w), "hyps"}.
         """
@@ -129,19 +130,13 @@ class MVSBase(nn.Module):
         logits = reg(volume).float()
         del volume
         prob = torch.softmax(logits, dim=1)
-        return {"depth": depth_regression(prob, hyps), "confidence": confidence_sum4(prob), "prob": prob,
-                "hyps": hyps}
+        depth = spacing.regress(prob, hyps, inverse)
+        return {"depth": depth, "confidence": confidence_sum4(prob), "prob": prob, "hyps": hyps}
 
     @staticmethod
     def crop(x: torch.Tensor, size: tuple[int, int], scale: float) -> torch.Tensor:
         """Crop a padded (B, h, w) map back to ceil(H·s) × ceil(W·s)."""
         return x[:, : math.ceil(size[0] * scale), : math.ceil(size[1] * scale)]
-
-
-def uniform_hypotheses(depth_min: torch.Tensor, depth_max: torch.Tensor, n: int) -> torch.Tensor:
-    """(B, n) depths evenly spaced over [depth_min, depth_max], both ends included."""
-    t = torch.linspace(0.0, 1.0, n, device=depth_min.device, dtype=torch.float32)
-    return depth_min[:, None] + (depth_max - depth_min)[:, None] * t
 
 
 class MVSNet(MVSBase):
@@ -162,10 +157,11 @@ class MVSNet(MVSBase):
         feats = self.view_features(self.features, inp.images)[0]
         h, w = feats[0].shape[-2:]
         Ks = scale_intrinsics(inp.K, 0.25)
-        planes = uniform_hypotheses(inp.depth_min, inp.depth_max, self.num_depths)
+        inverse = spacing.inverse_mask(self.conf, inp.depth_min, inp.depth_max)
+        planes = spacing.sweep_planes(inp.depth_min, inp.depth_max, self.num_depths, inverse)
         hyps = planes[:, :, None, None].expand(-1, -1, h, w)
         out = self.stage(feats, Ks[:, 0], [Ks[:, v] for v in range(1, Ks.shape[1])], inp.src_from_ref, hyps,
-                         self.reg)
+                         self.reg, inverse)
         stage = {"depth": self.crop(out["depth"], inp.size, 0.25),
                  "confidence": self.crop(out["confidence"], inp.size, 0.25), "scale": 0.25}
         full = [F.interpolate(out[k][:, None], scale_factor=4.0, mode="bilinear", align_corners=False)[:, 0]
