@@ -328,6 +328,21 @@ class DepthConfig:
     """'cpu' or 'cuda'."""
     keep_out_of_range: bool = False
     """Keep depths outside the view's [depth_min, depth_max] (default: they become 0 = invalid)."""
+    ground_prior: bool = True
+    """Pixels whose ray meets the ground (the plane under the cameras that ``views`` stores in the
+    scene's meta: normal to the cameras' common up, through the lowest sparse points) get their own
+    range: near end min(view's, g·(1 − m)), far end min(view's, g·(1 + m)) for the ground depth g
+    along the ray and m = ``ground_margin`` — the gravel in front of a facade is searched near the
+    plane, the facade above the horizon in the view's range as before. Scenes whose cameras agree
+    on no up (templeSR, dinoSR) have no plane and are unchanged. Measured (shipped weights):
+    Sceaux 1.51M → 1.53M points covering 0.410 → 0.507 of the photos' lower third (the peer 0.54);
+    100_7103 held out (eval_heldout): coverage 0.227 → 0.235, 21.67 → 21.69 dB on the pixels both
+    clouds cover, the pixels only the new one covers (gravel, lawn) at 16.5 dB (the old one's own
+    at 17.5);
+    held-out synthetic (seed 951, 8 presets) depth within 1 % 0.466 → 0.480, abs-rel 0.061 → 0.044,
+    F@2 0.2953 → 0.2990 (facade_weak −0.002, hard −0.001, the rest +0.001 to +0.009)."""
+    ground_margin: float = 0.25
+    """Relative half-width of a ground pixel's range around the ray's ground depth."""
     confidence: str = "final"
     """The confidence written beside each depth map: 'final' (the last stage's: with 8 hypotheses it
     is above 0.5 on 96–99 % of the pixels of held-out synthetic scenes, right or wrong) or 'stages'

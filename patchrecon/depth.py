@@ -34,6 +34,7 @@ from .normals import normals_from_depth
 from .runtime import autocast, bf16_supported, load_weights, setup_device
 from .scene import Scene, View
 from .utils import timed
+from .views.geometry import ground_depths
 from .workspace import Workspace, atomic_path
 
 
@@ -56,6 +57,29 @@ class ViewInputs:
     """(h, w) of the depth map."""
     K_ref: np.ndarray
     """(3, 3) float64 intrinsics of the depth map."""
+    pixel_range: tuple[np.ndarray, np.ndarray] | None = None
+    """Per-pixel (near, far), each (h, w) float32 (``DepthConfig.ground_prior``), or None."""
+
+    @property
+    def bounds(self) -> tuple:
+        """What a depth must lie in: (near, far) per pixel when set, else the view's range."""
+        return self.pixel_range if self.pixel_range is not None else self.depth_range
+
+
+def ground_range(view: View, size: tuple[int, int], K: np.ndarray, plane: list[float],
+                 rng: tuple[float, float], margin: float) -> tuple[np.ndarray, np.ndarray] | None:
+    """Per-pixel (near, far) (h, w) of a view whose pixels see the ground ``plane`` (n, h0): where a
+    ray meets it at depth g, near = min(lo, g·(1 − margin)) and far = min(hi, g·(1 + margin)); elsewhere
+    the view's (lo, hi). None when no ray of the view meets the ground."""
+    h, w = size
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    g = ground_depths(K, view.cam_from_world, np.asarray(plane, dtype=np.float64), u, v)
+    hit = np.isfinite(g)
+    if not hit.any():
+        return None
+    lo = np.where(hit, np.minimum(rng[0], g * (1.0 - margin)), rng[0]).astype(np.float32)
+    hi = np.where(hit, np.minimum(rng[1], g * (1.0 + margin)), rng[1]).astype(np.float32)
+    return lo, hi
 
 
 def output_paths(ws: Workspace, view: View) -> dict[str, Path]:
@@ -144,7 +168,10 @@ def view_inputs(ws: Workspace, scene: Scene, i: int, conf: DepthConfig,
     images, _ = pad_to_multiple(images.contiguous(), 32)
     K = torch.from_numpy(np.stack([g[0][1] for g in group])).float()[None]
     E = torch.from_numpy(np.stack([g[1].extrinsic for g in group])).float()[None]
-    return ViewInputs(images, K, E, (float(rng[0]), float(rng[1])), size, group[0][0][1])
+    rng = (float(rng[0]), float(rng[1]))
+    plane = scene.meta.get("ground") if conf.ground_prior else None
+    pixel = ground_range(view, size, group[0][0][1], plane, rng, conf.ground_margin) if plane else None
+    return ViewInputs(images, K, E, rng, size, group[0][0][1], pixel)
 
 
 @torch.inference_mode()
@@ -154,7 +181,12 @@ def predict(model: torch.nn.Module, inp: ViewInputs, device: torch.device, bf16:
 
     ``confidence``: 'final' (the last stage's probability mass around its depth) or 'stages' (the
     product of every stage's, up-sampled; see DepthConfig.confidence)."""
-    lo, hi = (torch.tensor([x], device=device) for x in inp.depth_range)
+    if inp.pixel_range is None:
+        lo, hi = (torch.tensor([x], device=device) for x in inp.depth_range)
+    else:  # the model pads the images to a multiple of 32; the ranges at the same (Hp, Wp)
+        Hp, Wp = inp.images.shape[-2:]
+        lo, hi = (F.pad(torch.from_numpy(r)[None, None], (0, Wp - r.shape[1], 0, Hp - r.shape[0]),
+                        mode="replicate")[:, 0].to(device) for r in inp.pixel_range)
     with autocast(device, bf16):
         out = model(inp.images.to(device), inp.K.to(device), inp.cam_from_world.to(device), lo, hi)
     h, w = inp.size
@@ -223,7 +255,7 @@ def depth_view(job: DepthJob, i: int) -> dict:
     except UnusableView as e:
         return {"skipped": str(e)}
     depth, confidence = predict(job.model, inp, job.device, job.bf16, job.conf.confidence)
-    dropped = drop_out_of_range(depth, confidence, inp.depth_range, job.conf.keep_out_of_range)
+    dropped = drop_out_of_range(depth, confidence, inp.bounds, job.conf.keep_out_of_range)
     write_view(output_paths(job.ws, job.scene.views[i]), depth, confidence, inp.K_ref)
     return {"dropped": dropped}
 
@@ -285,10 +317,11 @@ def _run(conf: DepthConfig, model_conf: ModelConfig, ws: Workspace, scene: Scene
             "notes": [w.note] if w.note else []}
 
 
-def drop_out_of_range(depth: np.ndarray, conf: np.ndarray, rng: tuple[float, float],
+def drop_out_of_range(depth: np.ndarray, conf: np.ndarray, rng: tuple,
                       keep: bool = False) -> int:
-    """Zero (in place) depths (and their confidences) outside the view's range; returns how many.
-    The depth stage's rule, also applied by the pseudo-label pass and the adaptation's validation."""
+    """Zero (in place) depths (and their confidences) outside the view's range ``rng`` (near, far):
+    floats, or (h, w) arrays per pixel (``ViewInputs.bounds``); returns how many. The depth stage's
+    rule, also applied by the pseudo-label pass and the adaptation's validation."""
     tol = 1e-5 * rng[1]  # float32 soft-argmax rounding
     bad = (depth > 0) & ((depth < rng[0] - tol) | (depth > rng[1] + tol))
     if keep:

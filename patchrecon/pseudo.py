@@ -81,7 +81,7 @@ def depth_pass(conf: PipelineConfig, ws: Workspace, scene: Scene, model: torch.n
             logger.info(f"pseudo-labels: skipping {e}")
             continue
         d, c = dp.predict(model, inp, device, False)
-        dp.drop_out_of_range(d, c, inp.depth_range)
+        dp.drop_out_of_range(d, c, inp.bounds)
         write_pfm(maps.depth_path(view.stem), d)
         write_pfm(maps.conf_path(view.stem), c)
         done.append(i)

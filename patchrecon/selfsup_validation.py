@@ -87,7 +87,7 @@ class Validation:
         maps, bf16 = {}, self.bf16 and bf16_supported(device)
         for i, inp in self.inputs.items():
             d, c = dp.predict(model, inp, device, bf16)
-            dp.drop_out_of_range(d, c, inp.depth_range)
+            dp.drop_out_of_range(d, c, inp.bounds)
             maps[i] = d
         store = _Maps(self.ws, self.scene, maps)
         kept = total = 0

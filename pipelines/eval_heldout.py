@@ -10,6 +10,9 @@ splats, those behind a nearer splat within ``--occlusion`` px hidden — and com
     .venv/bin/python pipelines/eval_heldout.py WS --out /tmp/ho --holdout 100_7102 100_7105 \\
         --variant default: --variant s50:fusion.adaptive_share=0.5
 
+Depth settings apply to the recomputed maps with ``--set`` (compare them on two workspaces whose
+other maps were made with the same settings).
+
 Prints one JSON line per (held-out view, variant): points, coverage (share of the photo's pixels a
 visible point lands on; of its foreground with ``--foreground N``: pixels brighter than N grey
 levels), psnr over the covered pixels, the mean absolute error there. Writes OUT/results.json.
@@ -116,6 +119,9 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--holdout", nargs="+", required=True, help="stems of the views to hold out")
     ap.add_argument("--variant", action="append", default=[], metavar="NAME:KEY=V,KEY=V",
                     help="fusion/depth settings to compare (repeatable; default: the defaults)")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="settings of the recomputed depth maps and of every variant "
+                    "(e.g. depth.ground_prior=true)")
     ap.add_argument("--max-size", type=int, default=800, help="longest side the photo is compared at")
     ap.add_argument("--occlusion", type=int, default=2)
     ap.add_argument("--foreground", type=float, default=0.0)
@@ -135,11 +141,11 @@ def main(argv: list[str] | None = None) -> int:
         if stem not in stems:
             raise SystemExit(f"no view {stem!r} in {ws.scene_json}")
         k = stems.index(stem)
-        base = build_config("default", None, [])
+        base = build_config("default", None, args.sets)
         sub = prepare(ws, k, args.out, base.depth.num_views)
         depth.main(base.depth, base.model, sub.root)
         for name, sets in variants:
-            conf = build_config("default", None, sets)
+            conf = build_config("default", None, [*args.sets, *sets])
             ply = sub.root / f"{name}.ply"
             fusion.fuse_scene(Scene.from_json(sub.scene_json), sub, conf.fusion, ply)
             rec = {"holdout": stem, "variant": name,

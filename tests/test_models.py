@@ -98,7 +98,7 @@ def test_bf16_autocast_close_to_fp32():
 
 def test_cascade_hypotheses_positive_and_centred():
     prev = torch.tensor([[[1.0, 3.0], [5.0, 0.05]]])
-    gamma, floor = torch.tensor([0.2]), torch.tensor([0.5])
+    gamma, floor = torch.tensor([0.2]).view(1, 1, 1), torch.tensor([0.5]).view(1, 1, 1)
     h = cascade_hypotheses(prev, 8, gamma, floor)
     assert h.shape == (1, 8, 2, 2)
     assert (h > 0).all() and (h >= 0.5 - 1e-6).all()
@@ -263,9 +263,9 @@ def test_fused_inference_volume_equals_training_volume_on_a_large_sweep():
 
 
 def test_inverse_sweep_is_even_in_inverse_depth_and_increasing():
-    planes = spacing.sweep_planes(torch.tensor([2.0, 2.0]), torch.tensor([20.0, 20.0]), 9,
+    planes = spacing.sweep_planes(torch.full((2, 1, 1), 2.0), torch.full((2, 1, 1), 20.0), 9,
                                   torch.tensor([True, False]))
-    inv, lin = planes
+    inv, lin = planes[:, :, 0, 0]
     assert inv[0].item() == pytest.approx(2.0) and inv[-1].item() == pytest.approx(20.0)
     assert torch.all(inv[1:] > inv[:-1])
     steps = (1.0 / inv[:-1]) - (1.0 / inv[1:])

@@ -43,17 +43,19 @@ def cascade_hypotheses(
     """Per-pixel hypotheses centred on ``prev``: n samples spanning n·interval, kept ≥ floor.
 
     Args:
-        prev: (B, h, w) up-sampled previous depth (detached by the caller); interval, floor: (B,).
+        prev: (B, h, w) up-sampled previous depth (detached by the caller); interval, floor: (B, h, w)
+            per pixel, or (B, 1, 1).
     Returns:
         (B, n, h, w) increasing along n; mean = prev wherever the window is not shifted.
 
     Example:
-        >>> h = cascade_hypotheses(torch.full((1, 1, 1), 5.0), 4, torch.tensor([1.0]), torch.tensor([0.1]))
+        >>> one = torch.ones(1, 1, 1)
+        >>> h = cascade_hypotheses(5 * one, 4, one, 0.1 * one)
         >>> [round(x, 4) for x in h.flatten().tolist()]
         [3.0, 4.3333, 5.6667, 7.0]
     """
-    span = (n * interval)[:, None, None]
-    low = torch.maximum(prev - span / 2, floor[:, None, None].expand_as(prev))
+    span = (n * interval).expand_as(prev)
+    low = torch.maximum(prev - span / 2, floor.expand_as(prev))
     t = torch.linspace(0.0, 1.0, n, device=prev.device, dtype=torch.float32)
     return low.unsqueeze(1) + span.unsqueeze(1) * t.view(1, n, 1, 1)
 
@@ -81,13 +83,11 @@ class CascadeMVSNet(MVSBase):
         conf = self.conf
         inp = prepare_inputs(images, K, cam_from_world, depth_min, depth_max)
         feats = self.view_features(self.features, inp.images)
-        interval = base_interval(inp.depth_min, inp.depth_max, conf.num_depths[0], conf.interval_ratios[0])
-        floor = MIN_DEPTH_FRACTION * inp.depth_min
         inverse = spacing.inverse_mask(conf, inp.depth_min, inp.depth_max)
         stages, prev = [], None
         for k, scale in enumerate(self.scales):
             h, w = feats[k][0].shape[-2:]
-            hyps = self.hypotheses(k, prev, inp, interval, floor, (h, w), inverse)
+            hyps = self.hypotheses(k, prev, inp, (h, w), inverse)
             Ks = scale_intrinsics(inp.K, scale)
             out = self.stage(feats[k], Ks[:, 0], [Ks[:, v] for v in range(1, Ks.shape[1])], inp.src_from_ref,
                              hyps, self.regs[k], inverse if k == 0 else torch.zeros_like(inverse))
@@ -102,13 +102,16 @@ class CascadeMVSNet(MVSBase):
         return {"depth": self.crop(depth, inp.size, 1.0), "confidence": self.crop(confidence, inp.size, 1.0),
                 "stages": stages}
 
-    def hypotheses(self, k, prev, inp, interval, floor, size, inverse) -> torch.Tensor:
+    def hypotheses(self, k, prev, inp, size, inverse) -> torch.Tensor:
         """(B, n_k, h, w): planes over the range for stage 0 (in inverse depth where ``inverse`` (B,)),
-        else around the detached up-sampled ``prev``."""
-        n = self.conf.num_depths[k]
+        else around the detached up-sampled ``prev``; with per-pixel ranges, each pixel's own
+        range, base interval and floor (``Inputs.range_at``)."""
+        conf = self.conf
+        n = conf.num_depths[k]
+        lo, hi = inp.range_at(size)
         if k == 0:
-            planes = spacing.sweep_planes(inp.depth_min, inp.depth_max, n, inverse)
-            return planes[:, :, None, None].expand(-1, -1, *size)
+            return spacing.sweep_planes(lo, hi, n, inverse).expand(-1, -1, *size)
         up = F.interpolate(prev.detach()[:, None], size=size, mode="bilinear", align_corners=False)[:, 0]
-        gamma = self.conf.interval_ratios[k] * self.conf.interval_scale * interval
-        return cascade_hypotheses(up, n, gamma, floor)
+        interval = base_interval(lo, hi, conf.num_depths[0], conf.interval_ratios[0])
+        gamma = conf.interval_ratios[k] * conf.interval_scale * interval
+        return cascade_hypotheses(up, n, gamma, MIN_DEPTH_FRACTION * lo)

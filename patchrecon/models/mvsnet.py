@@ -3,7 +3,8 @@
 Inputs of every backbone (INTERFACES.md)::
 
     images (B, V, 3, H, W) in [0, 1], view 0 = reference; K (B, V, 3, 3) at (H, W), OpenCV centres;
-    cam_from_world (B, V, 4, 4); depth_min, depth_max (B,)
+    cam_from_world (B, V, 4, 4); depth_min, depth_max (B,), or (B, H, W) per-pixel ranges (the
+    first sweep then spans each pixel's own range, the finer stages use its own step)
 
 Any H, W: the model pads bottom / right (replicate) to a multiple of 32 — which leaves K unchanged —
 and crops every output back: the stage at scale s returns ceil(H·s) × ceil(W·s) pixels whose
@@ -48,9 +49,23 @@ class Inputs:
     src_from_ref: list[torch.Tensor]
     """V−1 tensors (B, 4, 4)."""
     depth_min: torch.Tensor
+    """(B,) the nearest of the range (of every pixel's range when they are per pixel)."""
     depth_max: torch.Tensor
     size: tuple[int, int]
     """Original (H, W)."""
+    pixel_range: tuple[torch.Tensor, torch.Tensor] | None = None
+    """Per-pixel (near, far), each (B, Hp, Wp) padded, or None for one range per sample."""
+
+    def range_at(self, size: tuple[int, int]) -> tuple[torch.Tensor, torch.Tensor]:
+        """(near, far) at a stage of ``size`` (h, w) = Hp / s: (B, h, w) (the nearest / farthest of
+        the pixels each covers), or (B, 1, 1) without per-pixel ranges."""
+        if self.pixel_range is None:
+            return self.depth_min[:, None, None], self.depth_max[:, None, None]
+        lo, hi = self.pixel_range
+        k = lo.shape[-1] // size[1]
+        if k == 1:
+            return lo, hi
+        return -F.max_pool2d(-lo[:, None], k)[:, 0], F.max_pool2d(hi[:, None], k)[:, 0]
 
 
 def check_inputs(images, K, cam_from_world, depth_min, depth_max) -> None:
@@ -63,8 +78,10 @@ def check_inputs(images, K, cam_from_world, depth_min, depth_max) -> None:
     if tuple(K.shape) != (B, V, 3, 3) or tuple(cam_from_world.shape) != (B, V, 4, 4):
         raise PatchreconError(f"K {tuple(K.shape)} / cam_from_world {tuple(cam_from_world.shape)} "
                               f"do not match images {tuple(images.shape)}")
-    if depth_min.shape != (B,) or depth_max.shape != (B,):
-        raise PatchreconError(f"depth_min/max must be (B,)=({B},), got {tuple(depth_min.shape)}")
+    H, W = images.shape[-2:]
+    if depth_min.shape != depth_max.shape or tuple(depth_min.shape) not in ((B,), (B, H, W)):
+        raise PatchreconError(f"depth_min/max must be (B,)=({B},) or (B, H, W)=({B}, {H}, {W}), got "
+                              f"{tuple(depth_min.shape)} / {tuple(depth_max.shape)}")
 
 
 def prepare_inputs(images, K, cam_from_world, depth_min, depth_max) -> Inputs:
@@ -75,7 +92,11 @@ def prepare_inputs(images, K, cam_from_world, depth_min, depth_max) -> Inputs:
     x, _ = pad_to_multiple(x, PAD_MULTIPLE)
     E = cam_from_world.float()
     T = [relative_pose(E[:, 0], E[:, v]) for v in range(1, E.shape[1])]
-    return Inputs(x, K.float(), T, depth_min.float(), depth_max.float(), (H, W))
+    lo, hi = depth_min.float(), depth_max.float()
+    if lo.dim() == 1:
+        return Inputs(x, K.float(), T, lo, hi, (H, W))
+    pixel = tuple(pad_to_multiple(r, PAD_MULTIPLE)[0] for r in (lo, hi))
+    return Inputs(x, K.float(), T, lo.flatten(1).amin(1), hi.flatten(1).amax(1), (H, W), pixel)
 
 
 class MVSBase(nn.Module):
@@ -158,8 +179,7 @@ class MVSNet(MVSBase):
         h, w = feats[0].shape[-2:]
         Ks = scale_intrinsics(inp.K, 0.25)
         inverse = spacing.inverse_mask(self.conf, inp.depth_min, inp.depth_max)
-        planes = spacing.sweep_planes(inp.depth_min, inp.depth_max, self.num_depths, inverse)
-        hyps = planes[:, :, None, None].expand(-1, -1, h, w)
+        hyps = spacing.sweep_planes(*inp.range_at((h, w)), self.num_depths, inverse).expand(-1, -1, h, w)
         out = self.stage(feats, Ks[:, 0], [Ks[:, v] for v in range(1, Ks.shape[1])], inp.src_from_ref, hyps,
                          self.reg, inverse)
         stage = {"depth": self.crop(out["depth"], inp.size, 0.25),

@@ -32,7 +32,8 @@ def inverse_mask(conf: ModelConfig, depth_min: torch.Tensor, depth_max: torch.Te
 
     Example:
         >>> from patchrecon.config import ModelConfig
-        >>> inverse_mask(ModelConfig(), torch.tensor([1.0, 1.0]), torch.tensor([2.0, 5.0])).tolist()
+        >>> auto = ModelConfig(depth_spacing="auto")
+        >>> inverse_mask(auto, torch.tensor([1.0, 1.0]), torch.tensor([2.0, 5.0])).tolist()
         [False, True]
     """
     if conf.depth_spacing == "linear":
@@ -47,20 +48,22 @@ def inverse_mask(conf: ModelConfig, depth_min: torch.Tensor, depth_max: torch.Te
 
 def sweep_planes(depth_min: torch.Tensor, depth_max: torch.Tensor, n: int,
                  inverse: torch.Tensor) -> torch.Tensor:
-    """(B, n) fronto-parallel planes from depth_min to depth_max (both included), increasing; evenly
-    spaced in depth, or in inverse depth where ``inverse`` (B,) is set.
+    """(B, n, h, w) hypotheses from depth_min to depth_max (both included), increasing; evenly spaced
+    in depth, or in inverse depth where ``inverse`` (B,) is set. depth_min / depth_max: (B, h, w)
+    per-pixel ranges, or (B, 1, 1) for fronto-parallel planes (then h = w = 1).
 
     Example:
-        >>> sweep_planes(torch.tensor([1.0]), torch.tensor([4.0]), 3, torch.tensor([True])).tolist()
-        [[1.0, 1.600000023841858, 4.0]]
+        >>> one = torch.ones(1, 1, 1)
+        >>> sweep_planes(one, 4 * one, 3, torch.tensor([True])).flatten().tolist()
+        [1.0, 1.600000023841858, 4.0]
     """
-    t = torch.linspace(0.0, 1.0, n, device=depth_min.device, dtype=torch.float32)
-    linear = depth_min[:, None] + (depth_max - depth_min)[:, None] * t
+    t = torch.linspace(0.0, 1.0, n, device=depth_min.device, dtype=torch.float32).view(1, n, 1, 1)
+    lo, hi = depth_min.unsqueeze(1), depth_max.unsqueeze(1)
+    linear = lo + (hi - lo) * t
     if not bool(inverse.any()):
         return linear
-    near, far = 1.0 / depth_min[:, None], 1.0 / depth_max[:, None]
-    inv = 1.0 / (near + (far - near) * t)
-    return torch.where(inverse[:, None], inv, linear)
+    inv = 1.0 / (1.0 / lo + (1.0 / hi - 1.0 / lo) * t)
+    return torch.where(inverse.view(-1, 1, 1, 1), inv, linear)
 
 
 def regress(prob: torch.Tensor, hyps: torch.Tensor, inverse: torch.Tensor) -> torch.Tensor:

@@ -36,6 +36,31 @@ def world_up(cam_from_world: np.ndarray, min_agreement: float = 0.8) -> np.ndarr
     return mean / norm if norm >= min_agreement else None
 
 
+def ground_plane(cam_from_world: np.ndarray, points: np.ndarray,
+                 percentile: float = 1.0) -> np.ndarray | None:
+    """(4,) the ground (n, h0): points X on it have n · X = h0, n the cameras' common up and h0 the
+    ``percentile`` of the sparse points' heights; None without a common up or with < 10 points."""
+    up = world_up(cam_from_world)
+    if up is None or len(points) < 10:
+        return None
+    return np.r_[up, np.percentile(points @ up, percentile)]
+
+
+def ground_depths(K: np.ndarray, cam_from_world: np.ndarray, plane: np.ndarray, u: np.ndarray,
+                  v: np.ndarray) -> np.ndarray:
+    """Depth (camera z) at which the rays of pixels (u, v) (any shape, K's pixel frame) meet the ground
+    ``plane`` (4,), inf where a ray does not descend to it or the camera is not above it."""
+    R, t = cam_from_world[:, :3], cam_from_world[:, 3]
+    up, h0 = plane[:3], plane[3]
+    height = float((-R.T @ t) @ up) - h0
+    Kinv = np.linalg.inv(K)
+    rays = Kinv[:, 0, None] * u.ravel() + Kinv[:, 1, None] * v.ravel() + Kinv[:, 2, None]  # camera z = 1
+    down = -(R @ up) @ rays  # per unit of depth, how fast each ray descends (world ray R^T r)
+    with np.errstate(divide="ignore"):
+        depth = np.where((down > 1e-9) & (height > 0), height / np.maximum(down, 1e-12), np.inf)
+    return depth.reshape(u.shape)
+
+
 def ground_near_depths(K: np.ndarray, cam_from_world: np.ndarray, sizes: np.ndarray, points: np.ndarray,
                        percentile: float = 1.0, grid: int = 16) -> np.ndarray:
     """(n,) nearest depth at which each view sees the ground, NaN where it sees none.
@@ -48,21 +73,14 @@ def ground_near_depths(K: np.ndarray, cam_from_world: np.ndarray, sizes: np.ndar
     """
     n = len(cam_from_world)
     near = np.full(n, np.nan)
-    up = world_up(cam_from_world)
-    if up is None or len(points) < 10:
+    plane = ground_plane(cam_from_world, points, percentile)
+    if plane is None:
         return near
-    h0 = float(np.percentile(points @ up, percentile))
     for i in range(n):
-        R, t = cam_from_world[i, :, :3], cam_from_world[i, :, 3]
-        height = float((-R.T @ t) @ up) - h0
-        if height <= 0:
-            continue
         u, v = np.meshgrid(np.linspace(0, sizes[i, 0] - 1, grid), np.linspace(0, sizes[i, 1] - 1, grid))
-        rays = np.linalg.inv(K[i]) @ np.stack([u.ravel(), v.ravel(), np.ones(u.size)])  # camera z = 1
-        down = -(rays.T @ R) @ up  # per unit of depth, how fast the ray descends
-        hits = height / down[down > 1e-9]
-        if len(hits):
-            near[i] = float(hits.min())
+        hits = ground_depths(K[i], cam_from_world[i], plane, u, v)
+        if np.isfinite(hits).any():
+            near[i] = float(hits[np.isfinite(hits)].min())
     return near
 
 

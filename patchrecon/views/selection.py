@@ -14,6 +14,7 @@ from .geometry import (
     geometric_scores,
     geometric_sources,
     ground_near_depths,
+    ground_plane,
     point_bounds,
     sparse_depth_ranges,
 )
@@ -105,7 +106,8 @@ def select_views(model: SparseModel, conf: ViewsConfig) -> Scene:
                           K=model.K[i], cam_from_world=model.cam_from_world[i],
                           depth_min=float(ranges[i, 0]), depth_max=float(ranges[i, 1]),
                           sources=srcs, scores=scores, source_kind=kind, range_kind=range_kinds[i]))
+    plane = ground_plane(model.cam_from_world, model.points)
     meta = {"points": int(len(model.points)), "bounds": bounds.tolist(), "bounds_kind": bounds_kind,
-            "ground_near_views": grounded,
+            "ground_near_views": grounded, "ground": None if plane is None else plane.tolist(),
             "mvsnet_names": list(model.names)}
     return Scene(views=views, meta=meta)
