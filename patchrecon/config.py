@@ -115,7 +115,7 @@ class ViewsConfig:
     (weak 0.146 → 0.108) while F@2 moved by ±0.006. Rerun 2026-12-15 (confidence filter on, default
     fusion): 1.51M points covering 0.410 → 1.34M / 0.381; the ground's depth stays wrong (nearer than
     the facade's base, farther at the bottom rows): fronto-parallel sweeps do not find a surface
-    seen at this grazing angle."""
+    seen at this grazing angle over the whole range — ``depth.ground_prior`` searches it per pixel."""
     max_depth_ratio: float = 10.0
     """``ground_near`` lowers the near end at most to far / this."""
 
@@ -338,8 +338,7 @@ class DepthConfig:
     Sceaux 1.51M → 1.53M points covering 0.410 → 0.507 of the photos' lower third (the peer 0.54);
     100_7103 held out (eval_heldout): coverage 0.227 → 0.235, 21.67 → 21.69 dB on the pixels both
     clouds cover, the pixels only the new one covers (gravel, lawn) at 16.5 dB (the old one's own
-    at 17.5);
-    held-out synthetic (seed 951, 8 presets) depth within 1 % 0.466 → 0.480, abs-rel 0.061 → 0.044,
+    at 17.5); held-out synthetic (seed 951, 8 presets) depth within 1 % 0.466 → 0.480, abs-rel 0.061 → 0.044,
     F@2 0.2953 → 0.2990 (facade_weak −0.002, hard −0.001, the rest +0.001 to +0.009)."""
     ground_margin: float = 0.25
     """Relative half-width of a ground pixel's range around the ray's ground depth."""

@@ -181,12 +181,12 @@ def predict(model: torch.nn.Module, inp: ViewInputs, device: torch.device, bf16:
 
     ``confidence``: 'final' (the last stage's probability mass around its depth) or 'stages' (the
     product of every stage's, up-sampled; see DepthConfig.confidence)."""
+    from .models.modules import pad_to_multiple
+
     if inp.pixel_range is None:
         lo, hi = (torch.tensor([x], device=device) for x in inp.depth_range)
-    else:  # the model pads the images to a multiple of 32; the ranges at the same (Hp, Wp)
-        Hp, Wp = inp.images.shape[-2:]
-        lo, hi = (F.pad(torch.from_numpy(r)[None, None], (0, Wp - r.shape[1], 0, Hp - r.shape[0]),
-                        mode="replicate")[:, 0].to(device) for r in inp.pixel_range)
+    else:  # padded like the images (view_inputs), to the same (Hp, Wp)
+        lo, hi = (pad_to_multiple(torch.from_numpy(r)[None], 32)[0].to(device) for r in inp.pixel_range)
     with autocast(device, bf16):
         out = model(inp.images.to(device), inp.K.to(device), inp.cam_from_world.to(device), lo, hi)
     h, w = inp.size

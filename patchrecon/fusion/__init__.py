@@ -191,7 +191,7 @@ def _backdrop(store: MapStore, views: list[int], conf: FusionConfig,
     if on:
         logger.info("dark backdrop in the photos (median %.0f %% of the pixels at or below %g): points "
                     "landing on it are carved", 100 * share, conf.min_signal)
-        return lambda cloud: backdrop.carve(cloud, store, views, conf.min_signal, conf.backdrop_margin)
+        return backdrop.Backdrop(store, views, conf.min_signal, conf.backdrop_margin).carve
     return None
 
 

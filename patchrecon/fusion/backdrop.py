@@ -4,7 +4,9 @@ that sees it is not on the object — a depth that bled across the object's edge
 The visual-hull test of silhouette-based MVS (PMVS's optional silhouettes) applied to the photos'
 own underexposed pixels; nothing is carved where the photos have no such backdrop.
 
-``detect`` decides from the photos (``FusionConfig.backdrop`` 'auto'); ``carve`` removes the points.
+``detect`` decides from the photos (``FusionConfig.backdrop`` 'auto'); ``Backdrop`` reads each view's
+mask once (kept as packed bits: a cluster-by-cluster fusion carves every cluster against every view
+without reading the photos again) and carves the points.
 """
 
 from __future__ import annotations
@@ -45,15 +47,30 @@ def backdrop_mask(store: MapStore, i: int, level: float, margin: int) -> np.ndar
     return dark > 0
 
 
-def carve(cloud: Cloud, store: MapStore, views: list[int], level: float, margin: int) -> tuple[Cloud, int]:
-    """Remove the points that land on the backdrop of any of ``views`` (in front of the camera,
-    inside the image) → (kept cloud, points removed)."""
-    if len(cloud) == 0:
-        return cloud, 0
-    keep = np.ones(len(cloud), bool)
-    for i in views:
-        mask = backdrop_mask(store, i, level, margin)
-        inside, row, col, _ = project_pixels(cloud.xyz, store.scene.views[i], *mask.shape)
-        hit = np.flatnonzero(inside & keep)
-        keep[hit[mask[row[hit].astype(np.int64), col[hit].astype(np.int64)]]] = False
-    return cloud.take(keep), int((~keep).sum())
+class Backdrop:
+    """The backdrop masks of ``views`` (``backdrop_mask``), read once, and the carving against them."""
+
+    def __init__(self, store: MapStore, views: list[int], level: float, margin: int):
+        self.scene = store.scene
+        self.masks: dict[int, tuple[np.ndarray, tuple[int, int]]] = {}
+        for i in views:
+            mask = backdrop_mask(store, i, level, margin)
+            self.masks[i] = (np.packbits(mask, axis=None), mask.shape)
+
+    def mask(self, i: int) -> np.ndarray:
+        """(H, W) bool backdrop of view ``i`` at its depth map's size."""
+        bits, shape = self.masks[i]
+        return np.unpackbits(bits, count=shape[0] * shape[1]).reshape(shape).astype(bool)
+
+    def carve(self, cloud: Cloud) -> tuple[Cloud, int]:
+        """Remove the points that land on the backdrop of any view (in front of the camera, inside the
+        image) → (kept cloud, points removed)."""
+        if len(cloud) == 0:
+            return cloud, 0
+        keep = np.ones(len(cloud), bool)
+        for i in self.masks:
+            mask = self.mask(i)
+            inside, row, col, _ = project_pixels(cloud.xyz, self.scene.views[i], *mask.shape)
+            hit = np.flatnonzero(inside & keep)
+            keep[hit[mask[row[hit].astype(np.int64), col[hit].astype(np.int64)]]] = False
+        return cloud.take(keep), int((~keep).sum())

@@ -27,6 +27,7 @@ from ..errors import PatchreconError
 
 SPACINGS = ("linear", "inverse", "auto")
 
+
 def inverse_mask(conf: ModelConfig, depth_min: torch.Tensor, depth_max: torch.Tensor) -> torch.Tensor:
     """(B,) bool: which samples sweep in inverse depth.
 
