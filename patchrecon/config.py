@@ -315,6 +315,53 @@ class SelfSupConfig:
 
 
 @dataclass
+class PlanesConfig:
+    """Planar completion and sky removal, the depth stage's last pass (``patchrecon.planes``).
+
+    Weakly textured surfaces (a white floor, a wall, plaster) give the network no photometric
+    signal: its depth there is a mottled guess and fusion keeps little of it. Per view the pass
+    splits the photo into edge-free regions, fits a plane (inverse depth affine in the pixel
+    coordinates) to the pixels of each region that fusion's rule confirms on the network's maps,
+    and gives the region's unconfirmed pixels the plane's depth; a region whose photo matches its
+    best sources better at infinity (rotation only) than at its depth is sky: no depth there."""
+
+    enabled: bool = True
+    """Run the pass (the network's own maps stay in ``depth/network/``)."""
+    edge_low: float = 8.0
+    """Canny's low threshold (grey levels, on the photo blurred with sigma 1 px)."""
+    edge_high: float = 24.0
+    """Canny's high threshold."""
+    min_region: float = 0.002
+    """Smallest region considered, as a share of the view's pixels."""
+    min_brightness: float = 48.0
+    """Regions whose median brightest channel is below this (grey levels) are left alone: templeSR's
+    dim black cloth (18–47) took planes and 0.95 → 0.94 of the temple's points stayed inside its
+    silhouettes."""
+    min_support: int = 50
+    """Confirmed pixels a region needs for a plane."""
+    tolerance: float = 0.015
+    """Relative depth error of a plane's inliers."""
+    min_inliers: float = 0.25
+    """Share of a region's confirmed pixels the plane must explain."""
+    min_spread: float = 0.3
+    """The inliers' spread (standard deviation along their minor axis) relative to the region's: a
+    plane is not extrapolated from one corner or one edge of its region."""
+    skip_top: bool = True
+    """Regions that reach the photo's top row get no plane: outdoors that is the sky, to which the
+    network gives far depths consistent enough across views for fusion to confirm a plane (Sceaux's
+    blue sky took one)."""
+    iterations: int = 1000
+    """RANSAC hypotheses per region."""
+    sky: bool = True
+    """Regions that look like sky (at infinity) lose their depth."""
+    sky_ratio: float = 0.5
+    """Sky: the photo's mean difference to its best sources at infinity is below this share of the
+    difference at the region's depth (median over the two best sources)..."""
+    sky_margin: float = 2.0
+    """... and at least this many grey levels below it (a blank region matches everywhere)."""
+
+
+@dataclass
 class DepthConfig:
     num_views: int = 5
     """N1: views per depth map, the reference included (paper's evaluation: 5)."""
@@ -351,6 +398,8 @@ class DepthConfig:
     |error| < 1 % final 0.745–0.775, stages 0.744–0.774; share of correct depths among those above
     0.5: final 0.59/0.21/0.83/0.17, stages 0.65/0.28/0.85/0.23 (rich/weak/facade/hard). The fused
     F@2 mm does not move (rich 0.514 → 0.514, weak 0.206 → 0.205): the multi-view check decides."""
+    planes: PlanesConfig = field(default_factory=PlanesConfig)
+    """Planar completion and sky removal after the network (``depth.planes.enabled``)."""
 
 
 @dataclass

@@ -23,7 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
-from .config import DepthConfig, ExecutorConfig, ModelConfig
+from .config import DepthConfig, ExecutorConfig, FusionConfig, ModelConfig
 from .data import read_image, resize_scale
 from .errors import PatchreconError
 from .executor import Executor, open_executor
@@ -261,8 +261,9 @@ def depth_view(job: DepthJob, i: int) -> dict:
 
 
 def main(conf: DepthConfig, model_conf: ModelConfig, ws: Path, overwrite: bool = False,
-         executor: ExecutorConfig | Executor | None = None) -> Path:
-    """Depth maps of every view of the workspace; returns the ``depth/`` folder.
+         executor: ExecutorConfig | Executor | None = None, fusion: FusionConfig | None = None) -> Path:
+    """Depth maps of every view of the workspace, then the planes pass (``patchrecon.planes``, with
+    ``fusion``'s rule; default FusionConfig()); returns the ``depth/`` folder.
 
     ``executor``: where the views run (default local); views whose worker died are reported lost
     (PatchreconError after the others are written): a rerun computes only what is missing."""
@@ -273,14 +274,17 @@ def main(conf: DepthConfig, model_conf: ModelConfig, ws: Path, overwrite: bool =
     todo = [i for i, p in enumerate(paths) if overwrite or not all(x.exists() for x in p.values())]
     if not todo:
         logger.info(f"depth maps of all {len(scene)} views exist (--overwrite to redo them)")
-        return ws.depth
-    with timed() as info, open_executor(executor) as ex:
-        result = _run(conf, model_conf, ws, scene, todo, ex)
-    ws.update_summary("depth", {**info, **result})
-    if result["lost"]:
-        raise PatchreconError(f"depth: {len(result['lost'])} of {len(todo)} views lost ("
-                              f"{result['lost_reason']}): {', '.join(result['lost'][:10])}; the others are "
-                              "written: rerun the same command to compute the rest")
+    else:
+        with timed() as info, open_executor(executor) as ex:
+            result = _run(conf, model_conf, ws, scene, todo, ex)
+        ws.update_summary("depth", {**info, **result})
+        if result["lost"]:
+            raise PatchreconError(f"depth: {len(result['lost'])} of {len(todo)} views lost ("
+                                  f"{result['lost_reason']}): {', '.join(result['lost'][:10])}; the others "
+                                  "are written: rerun the same command to compute the rest")
+    from . import planes
+
+    planes.main(conf.planes, ws, fusion, overwrite=overwrite)
     return ws.depth
 
 

@@ -185,7 +185,7 @@ def _depth(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) 
     from . import depth
 
     depth.main(conf.depth, conf.model, ws.root, overwrite=opts.overwrite,
-               executor=opts.executor or conf.executor)
+               executor=opts.executor or conf.executor, fusion=conf.fusion)
 
 
 def _fuse(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunOptions) -> None:

@@ -128,7 +128,7 @@ def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path
             t0 = time.time()
             if adapt > 0:
                 selfsup.main(conf, target)
-            depth.main(conf.depth, conf.model, target)
+            depth.main(conf.depth, conf.model, target, fusion=conf.fusion)
             logger.info(f"{name} {ws.name}: {'adaptation + ' if adapt else ''}depth {time.time() - t0:.1f} s")
         res[ws.name] = {"preset": ws.name.split("_", 1)[1].rsplit("_", 1)[0],
                         **evaluate(target, scene, conf.fusion.conf_threshold)}

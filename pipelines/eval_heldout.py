@@ -143,7 +143,7 @@ def main(argv: list[str] | None = None) -> int:
         k = stems.index(stem)
         base = build_config("default", None, args.sets)
         sub = prepare(ws, k, args.out, base.depth.num_views)
-        depth.main(base.depth, base.model, sub.root)
+        depth.main(base.depth, base.model, sub.root, fusion=base.fusion)
         for name, sets in variants:
             conf = build_config("default", None, [*args.sets, *sets])
             ply = sub.root / f"{name}.ply"

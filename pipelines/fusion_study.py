@@ -44,7 +44,7 @@ def prepare(preset: str, seed: int, views: int, width: int, height: int, out: Pa
     if not (ws / "depth").is_dir() or not any((ws / "depth").glob("*.depth.pfm")):
         sfm.main(conf.sfm, scene / "images", ws, cameras=scene / "gt_colmap")
         views_stage.main(conf.views, ws)
-    depth.main(conf.depth, conf.model, ws)
+    depth.main(conf.depth, conf.model, ws, fusion=conf.fusion)
     return scene, ws
 
 

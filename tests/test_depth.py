@@ -62,10 +62,12 @@ def test_resume_skips_finished_views_and_redoes_missing(ws: Path) -> None:
     model_conf = tiny_conf().model
     dp.main(_conf(), model_conf, ws)
     scene = Scene.from_json(ws / "scene.json")
-    mtimes = {v.stem: (ws / "depth" / f"{v.stem}.depth.pfm").stat().st_mtime_ns for v in scene.views}
+    # the network's maps (the planes pass then rewrites every final map from them)
+    net = ws / "depth" / "network"
+    mtimes = {v.stem: (net / f"{v.stem}.depth.pfm").stat().st_mtime_ns for v in scene.views}
     (ws / "stereo/normal_maps" / f"{scene.views[2].name}.geometric.bin").unlink()
     dp.main(_conf(), model_conf, ws)
-    now = {v.stem: (ws / "depth" / f"{v.stem}.depth.pfm").stat().st_mtime_ns for v in scene.views}
+    now = {v.stem: (net / f"{v.stem}.depth.pfm").stat().st_mtime_ns for v in scene.views}
     changed = [s for s in now if now[s] != mtimes[s]]
     assert changed == [scene.views[2].stem]
     assert json.loads((ws / "summary.json").read_text())["depth"]["computed"] == 1

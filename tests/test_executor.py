@@ -30,7 +30,7 @@ import torch
 from patchrecon import depth as dp
 from patchrecon import fusion
 from patchrecon.cli import main as cli_main
-from patchrecon.config import DepthConfig, ExecutorConfig, FusionConfig, ModelConfig
+from patchrecon.config import DepthConfig, ExecutorConfig, FusionConfig, ModelConfig, PlanesConfig
 from patchrecon.errors import PatchreconError
 from patchrecon.executor import LocalExecutor, make_executor
 from patchrecon.io.pfm import read_pfm
@@ -89,7 +89,8 @@ def scene_ws(tmp_path_factory) -> Path:
 
 
 def _depth_conf() -> DepthConfig:
-    return DepthConfig(weights="default", num_views=3)
+    """The depth stage alone (the planes pass after it is tested in test_planes)."""
+    return DepthConfig(weights="default", num_views=3, planes=PlanesConfig(enabled=False))
 
 
 def _maps(ws: Path) -> dict[str, np.ndarray]:

@@ -43,7 +43,8 @@ def depth(
         "num_views": num_views, "max_image_size": max_image_size, "weights": weights, "bf16": bf16,
         "device": device}, section="depth")
     apply_options(conf, executor_options(executor, ray_address))
-    out = run_depth(conf.depth, conf.model, workspace, overwrite=overwrite, executor=conf.executor)
+    out = run_depth(conf.depth, conf.model, workspace, overwrite=overwrite, executor=conf.executor,
+                    fusion=conf.fusion)
     info = Workspace(workspace).read_summary().get("depth", {})
     if info:
         typer.echo(f"{info.get('computed', 0)} depth maps computed, {len(info.get('skipped', []))} skipped, "

@@ -1,0 +1,360 @@
+"""Planar completion and sky removal: the depth stage's last pass (``depth.planes``, PlanesConfig).
+
+The network's depth is right where the photos have texture and a mottled guess on blank surfaces (a
+white floor, a wall, plaster): fusion keeps little of it. Per view, after every view has its map:
+
+1. **regions** — connected edge-free areas of the photo (Canny on the grey photo blurred by 1 px,
+   edges dilated by 1 px), each at least ``min_region`` of the view: the blank surfaces;
+2. **support** — the pixels fusion's own rule confirms on the network's maps
+   (``fusion.validated_depth``), counted for the region within 3 px of it (texture lies on its edges);
+3. **plane** — RANSAC on the support of inverse depth affine in the pixel coordinates (exact for a
+   plane: 1/d = a·x + b·y + c); accepted when it explains ``min_inliers`` of the support, spread over
+   the region (``min_spread``), and the region does not reach the photo's top row (``skip_top``: the
+   sky, whose far guesses the network makes consistently); the region's unconfirmed pixels take its
+   depth (within the view's range);
+4. **sky** — a region that reaches the photo's top row and matches its two best sources better at
+   infinity (the rotation-only homography K_j R_j R_iᵀ K_i⁻¹) than at its depth, by ``sky_ratio``
+   and ``sky_margin``, loses its depth (0, confidence 0): the multi-view check alone lets the
+   network's consistent far guesses into the cloud.
+
+Files: the network's maps are kept in ``depth/network/<stem>.{depth,conf}.pfm`` (the pass reads
+only those, so a rerun gives the same maps); ``depth/<stem>.*`` (PFM, preview, COLMAP maps) are
+rewritten; ``depth/planes.json`` records, per view, the size and time of the map it wrote: a map
+the depth stage rewrote since is the network's again and the pass reruns for all views. With the
+pass off, the network's maps are put back.
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import json
+import os
+import shutil
+from dataclasses import dataclass
+from pathlib import Path
+
+import cv2
+import numpy as np
+
+from .config import FusionConfig, PlanesConfig
+from .errors import PatchreconError
+from .io.pfm import read_pfm
+from .log import logger
+from .scene import Scene
+from .utils import timed
+from .workspace import Workspace, atomic_path, write_json_atomic
+
+SUPPORT_RADIUS = 3
+"""Pixels: confirmed pixels this close to a region (its edge band) support its plane."""
+SKY_SOURCES = 2
+"""Best sources the sky test compares against (median)."""
+RECORD = "planes.json"
+
+
+@dataclass(frozen=True)
+class NetworkMaps(Workspace):
+    """The workspace with the network's own maps (``depth/network/``) as fusion reads them."""
+
+    def depth_path(self, stem: str) -> Path:
+        return self.root / "depth" / "network" / f"{stem}.depth.pfm"
+
+    def conf_path(self, stem: str) -> Path:
+        return self.root / "depth" / "network" / f"{stem}.conf.pfm"
+
+
+# ---------------------------------------------------------------------------------------------
+# regions and planes
+
+
+def regions(rgb: np.ndarray, conf: PlanesConfig) -> np.ndarray:
+    """(H, W) int32 labels of the edge-free regions of ``rgb`` (H, W, 3) uint8; 0 = edge or small."""
+    grey = cv2.GaussianBlur(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY), (0, 0), 1.0)
+    edges = cv2.dilate(cv2.Canny(grey, conf.edge_low, conf.edge_high), np.ones((3, 3), np.uint8))
+    n, labels = cv2.connectedComponents((edges == 0).astype(np.uint8), connectivity=4)
+    area = np.bincount(labels.ravel(), minlength=n)
+    keep = area >= conf.min_region * labels.size
+    keep[0] = False
+    return np.where(keep[labels] & (edges == 0), labels, 0).astype(np.int32)
+
+
+def dim_regions_removed(labels: np.ndarray, brightest: np.ndarray, level: float) -> np.ndarray:
+    """``labels`` without the regions whose median brightest channel (``brightest`` (H, W)) is below
+    ``level``: a dim backdrop has too little signal for a plane (templeSR's black cloth)."""
+    out = labels.copy()
+    for r in np.unique(labels[labels > 0]):
+        region = labels == r
+        if np.median(brightest[region]) < level:
+            out[region] = 0
+    return out
+
+
+def grown(labels: np.ndarray, radius: int = SUPPORT_RADIUS) -> np.ndarray:
+    """``labels`` with every unlabelled pixel within ``radius`` px of a region given that region's
+    label (the nearest one)."""
+    if not (labels > 0).any():
+        return labels
+    dist, near = cv2.distanceTransformWithLabels((labels == 0).astype(np.uint8), cv2.DIST_L2, 3,
+                                                 labelType=cv2.DIST_LABEL_PIXEL)
+    flat = labels.ravel()
+    inside = np.flatnonzero(flat > 0)  # DIST_LABEL_PIXEL numbers the labelled pixels in scan order
+    band = (labels == 0) & (dist <= radius)
+    out = labels.copy()
+    out[band] = flat[inside[near[band] - 1]]
+    return out
+
+
+def fit_plane(x: np.ndarray, y: np.ndarray, q: np.ndarray, conf: PlanesConfig,
+              rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
+    """RANSAC fit of q = a·x + b·y + c (q: inverse depth (N,), x, y (N,)), refined by least squares on
+    its inliers (relative error of 1/q below ``tolerance``) → (a, b, c) and the inlier mask (N,)."""
+    A = np.stack([x, y, np.ones_like(x)], 1)
+    picks = rng.integers(0, len(q), size=(conf.iterations, 3))
+    M, b = A[picks], q[picks]
+    ok = np.abs(np.linalg.det(M)) > 1e-12
+    if not ok.any():
+        return None
+    planes = np.linalg.solve(M[ok], b[ok][..., None])[..., 0]  # (k, 3)
+    sub = rng.choice(len(q), size=min(len(q), 3000), replace=False)
+    score = (np.abs(A[sub] @ planes.T / q[sub, None] - 1) < conf.tolerance).sum(0)
+    best = planes[score.argmax()]
+    inliers = np.abs(A @ best / q - 1) < conf.tolerance
+    for tol in (conf.tolerance, conf.tolerance / 3):  # tightened: the correct cluster, not its halo
+        inside = np.abs(A @ best / q - 1) < tol
+        if inside.sum() < 3:
+            break
+        best = np.linalg.lstsq(A[inside], q[inside], rcond=None)[0]
+    return best, inliers
+
+
+def minor_spread(x: np.ndarray, y: np.ndarray) -> float:
+    """Standard deviation of the points (x, y) (N,) along their minor axis (0 for collinear points)."""
+    if len(x) < 3:
+        return 0.0
+    return float(np.sqrt(max(np.linalg.eigvalsh(np.cov(np.stack([x, y])))[0], 0.0)))
+
+
+def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf: PlanesConfig,
+               rng: np.random.Generator, bounds: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+    """``depth`` (H, W) with the unconfirmed pixels of every region that a plane fits replaced by the
+    plane's depth; ``support`` (H, W): confirmed depth, 0 elsewhere → (depth, filled (H, W) bool)."""
+    h, w = depth.shape
+    x, y = np.meshgrid(np.arange(w, dtype=np.float64) / w, np.arange(h, dtype=np.float64) / w)
+    out, filled = depth.copy(), np.zeros((h, w), bool)
+    near = grown(labels)
+    for r in np.unique(labels[labels > 0]):
+        sup = (near == r) & (support > 0)
+        if sup.sum() < conf.min_support:
+            continue
+        fit = fit_plane(x[sup], y[sup], 1.0 / support[sup].astype(np.float64), conf, rng)
+        if fit is None or fit[1].mean() < conf.min_inliers:
+            continue
+        plane, inliers = fit
+        region = labels == r
+        if conf.skip_top and region[0].any():
+            continue
+        spread = minor_spread(x[sup][inliers], y[sup][inliers])
+        if spread < conf.min_spread * minor_spread(x[region], y[region]):
+            continue  # support along a line (one edge of a strip) leaves the plane's tilt free
+        target = region & (support <= 0)
+        q = plane[0] * x[target] + plane[1] * y[target] + plane[2]
+        d = 1.0 / np.maximum(q, 1e-12)
+        ok = (q > 0) & (d >= bounds[0]) & (d <= bounds[1])
+        idx = np.flatnonzero(target.ravel())[ok]
+        out.ravel()[idx] = d[ok]
+        filled.ravel()[idx] = True
+    return out, filled
+
+
+# ---------------------------------------------------------------------------------------------
+# sky
+
+
+def _grey(store, i: int) -> np.ndarray:
+    shape = store.depth(i).shape
+    rgb = store.colors(i).reshape(*shape, 3)
+    return cv2.GaussianBlur(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32), (0, 0), 1.0)
+
+
+def warp_source(store, i: int, j: int, depth: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+    """Source ``j``'s grey photo sampled at view ``i``'s pixels seen at ``depth`` (H, W) of view i,
+    or at infinity (None) → (values (H, W) float32, inside (H, W) bool)."""
+    scene = store.scene
+    vi, vj = scene.views[i], scene.views[j]
+    h, w = store.depth(i).shape
+    hj, wj = store.depth(j).shape
+    Ki, Kj = vi.scaled_K(w, h), vj.scaled_K(wj, hj)
+    px, py = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([px, py, np.ones_like(px)], -1) @ np.linalg.inv(Ki).T
+    if depth is None:
+        xc = rays @ (vj.R @ vi.R.T).T
+    else:
+        world = (rays * depth[..., None] - vi.t) @ vi.R
+        xc = world @ vj.R.T + vj.t
+    p = xc @ Kj.T
+    z = p[..., 2]
+    front = z > 1e-9
+    u = np.where(front, p[..., 0] / np.where(front, z, 1), -1)
+    v = np.where(front, p[..., 1] / np.where(front, z, 1), -1)
+    inside = front & (u >= 0) & (u <= wj - 1) & (v >= 0) & (v <= hj - 1)
+    if depth is not None:
+        inside &= depth > 0
+    values = cv2.remap(_grey(store, j), u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR)
+    return values, inside
+
+
+def sky_labels(store, i: int, sources: list[int], labels: np.ndarray, depth: np.ndarray,
+               conf: PlanesConfig) -> list[int]:
+    """Labels of the regions of view ``i`` that match the best sources better at infinity than at
+    ``depth`` (H, W): mean absolute grey difference, median over ``SKY_SOURCES`` sources."""
+    n = int(labels.max()) + 1
+    if n <= 1 or not sources:
+        return []
+    top = np.zeros(n, bool)
+    top[labels[0]] = True  # the sky is above: a region below it with a noisy depth matches nothing
+    ref, flat = _grey(store, i), labels.ravel()
+    at_inf, at_depth = [], []
+    for j in sources[:SKY_SOURCES]:
+        costs = []
+        for d in (None, depth):
+            values, inside = warp_source(store, i, j, d)
+            costs.append((np.abs(values - ref).ravel(), inside.ravel()))
+        both = costs[0][1] & costs[1][1]
+        count = np.bincount(flat[both], minlength=n)
+        mean = [np.bincount(flat[both], weights=c[0][both], minlength=n) / np.maximum(count, 1)
+                for c in costs]
+        mean[0][count < conf.min_support] = np.nan
+        at_inf.append(mean[0])
+        at_depth.append(mean[1])
+    inf, dep = np.nanmedian(np.array(at_inf), 0), np.nanmedian(np.array(at_depth), 0)
+    with np.errstate(invalid="ignore"):
+        sky = (inf < conf.sky_ratio * dep) & (dep - inf > conf.sky_margin) & top
+    sky[0] = False
+    return [int(r) for r in np.flatnonzero(sky)]
+
+
+# ---------------------------------------------------------------------------------------------
+# one view, the workspace
+
+
+def complete_view(store, i: int, sources: list[int], fusion: FusionConfig,
+                  conf: PlanesConfig) -> tuple[np.ndarray, np.ndarray, dict]:
+    """View ``i``'s network depth with its planes filled in and its sky removed → (depth (H, W),
+    confidence (H, W), counts). ``store``: a MapStore over the network's maps."""
+    from .fusion import validated_depth
+    from .fusion.store import MapStore
+
+    assert isinstance(store, MapStore)
+    view, depth = store.scene.views[i], store.depth(i)
+    confidence = store.confidence(i, depth.shape).copy()
+    support, _ = validated_depth(store, i, sources, fusion)
+    rgb = store.colors(i).reshape(*depth.shape, 3)
+    labels = regions(rgb, conf)
+    labels = dim_regions_removed(labels, rgb.max(axis=2), conf.min_brightness)
+    bounds = (view.depth_min or 0.0, view.depth_max or np.inf)
+    rng = np.random.default_rng(i)
+    out, filled = plane_fill(depth, support, labels, conf, rng, bounds)
+    sky = np.zeros(depth.shape, bool)
+    if conf.sky:
+        sky = np.isin(labels, sky_labels(store, i, sources, labels, out, conf))
+        out[sky], confidence[sky] = 0, 0
+    return out.astype(np.float32), confidence, {"filled": int((filled & ~sky).sum()),
+                                                 "sky": int(sky.sum()), "pixels": int(depth.size)}
+
+
+def _stamp(path: Path) -> list[int]:
+    st = path.stat()
+    return [st.st_mtime_ns, st.st_size]
+
+
+def _settings(conf: PlanesConfig, fusion: FusionConfig) -> dict:
+    return {"planes": dataclasses.asdict(conf), "fusion": dataclasses.asdict(fusion)}
+
+
+def _keep_network_maps(ws: Workspace, scene: Scene, record: dict) -> bool:
+    """Copy every map the depth stage wrote since the last pass into ``depth/network/``; True when
+    any was copied (or none was kept yet)."""
+    net, done, changed = NetworkMaps(ws.root), record.get("views", {}), False
+    for view in scene.views:
+        path = ws.depth_path(view.stem)
+        if not path.exists():
+            continue
+        kept = net.depth_path(view.stem).exists() and net.conf_path(view.stem).exists()
+        if kept and done.get(view.stem) == _stamp(path):
+            continue
+        pairs = ((path, net.depth_path(view.stem)), (ws.conf_path(view.stem), net.conf_path(view.stem)))
+        for src, dst in pairs:
+            if src.exists():
+                with atomic_path(dst) as tmp:
+                    shutil.copyfile(src, tmp)
+        changed = True
+    return changed
+
+
+def restore_network_maps(ws: Workspace, scene: Scene) -> int:
+    """Put the network's maps back where the pass had written its own (the pass switched off)."""
+    from .depth import output_paths, write_view
+
+    record_path, net = ws.depth / RECORD, NetworkMaps(ws.root)
+    if not record_path.exists():
+        return 0
+    done, restored = json.loads(record_path.read_text()).get("views", {}), 0
+    for view in scene.views:
+        path = ws.depth_path(view.stem)
+        if not (path.exists() and net.depth_path(view.stem).exists() and done.get(view.stem) == _stamp(path)):
+            continue
+        depth, conf = read_pfm(net.depth_path(view.stem)), read_pfm(net.conf_path(view.stem))
+        write_view(output_paths(ws, view), depth, conf, view.scaled_K(depth.shape[1], depth.shape[0]))
+        restored += 1
+    os.remove(record_path)
+    return restored
+
+
+def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None = None,
+         overwrite: bool = False) -> dict:
+    """The pass over every view with a depth map (``fusion``: the rule that confirms the support,
+    default FusionConfig()); skipped when its record shows the same maps and settings. Returns the
+    counts written to the summary."""
+    from .depth import output_paths, write_view
+    from .fusion import plan_views
+    from .fusion.store import MapStore
+
+    ws = Workspace(ws) if not isinstance(ws, Workspace) else ws
+    scene = Scene.from_json(ws.scene_json)
+    if not conf.enabled:
+        n = restore_network_maps(ws, scene)
+        if n:
+            logger.info(f"planes: off, the network's depth maps of {n} views put back")
+        return {}
+    fusion = fusion or FusionConfig()
+    record_path = ws.depth / RECORD
+    try:
+        record = json.loads(record_path.read_text()) if record_path.exists() else {}
+    except (OSError, ValueError):
+        record = {}
+    changed = _keep_network_maps(ws, scene, record)
+    if not (changed or overwrite) and record.get("settings") == _settings(conf, fusion):
+        logger.info("planes: the depth maps already hold their planes and sky (--overwrite to redo)")
+        return record.get("counts", {})
+    store = MapStore(NetworkMaps(ws.root), scene, capacity=fusion.num_sources + 2)  # no recomputed normals
+    try:
+        plan, _ = plan_views(scene, store, fusion)
+    except PatchreconError as e:
+        logger.warning(f"planes: skipped ({e})")
+        return {}
+    totals, views = {"filled": 0, "sky": 0, "pixels": 0}, {}
+    with timed() as info:
+        for i, sources in plan.items():
+            view = scene.views[i]
+            depth, confidence, counts = complete_view(store, i, sources, fusion, conf)
+            K = view.scaled_K(depth.shape[1], depth.shape[0])
+            write_view(output_paths(ws, view), depth, confidence, K)
+            views[view.stem] = _stamp(ws.depth_path(view.stem))
+            for k in totals:
+                totals[k] += counts[k]
+    counts = {"views": len(views), "filled_share": totals["filled"] / max(totals["pixels"], 1),
+              "sky_share": totals["sky"] / max(totals["pixels"], 1), **info}
+    write_json_atomic(record_path, {"settings": _settings(conf, fusion), "views": views, "counts": counts})
+    logger.info(f"planes: {len(views)} views, {counts['filled_share']:.1%} of the pixels from planes, "
+                f"{counts['sky_share']:.1%} sky removed, {info['seconds']:.1f} s")
+    ws.update_summary("planes", counts)
+    return counts

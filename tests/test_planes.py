@@ -1,0 +1,180 @@
+"""Planar completion and sky removal (patchrecon.planes): the plane fit, the regions, and the pass on
+a synthetic scene whose blank surfaces carry noise instead of depth."""
+
+import json
+
+import numpy as np
+import pytest
+
+from patchrecon import planes
+from patchrecon.config import FusionConfig, PlanesConfig
+from patchrecon.io.pfm import read_pfm, write_pfm
+from patchrecon.scene import Scene
+from patchrecon.workspace import Workspace
+
+
+def test_fit_plane_recovers_inverse_depth_plane_among_outliers():
+    rng = np.random.default_rng(0)
+    x, y = rng.uniform(0, 1, 4000), rng.uniform(0, 0.75, 4000)
+    q = 0.002 * x - 0.001 * y + 0.0015  # 1/d of a plane: affine in the pixel coordinates
+    wrong = rng.random(4000) < 0.7  # 70 % outliers, as on a blank floor
+    q_obs = np.where(wrong, q * rng.uniform(0.7, 1.3, 4000), q)
+    plane, inliers = planes.fit_plane(x, y, q_obs, PlanesConfig(), rng)
+    assert np.allclose(plane, [0.002, -0.001, 0.0015], rtol=1e-3, atol=1e-7)
+    assert inliers[~wrong].mean() == 1.0
+    assert inliers[wrong].mean() < 0.1
+
+
+def test_regions_split_blank_areas_at_edges_and_drop_texture():
+    rgb = np.full((60, 80, 3), 200, np.uint8)
+    rgb[:, 40:] = 120  # two blank halves, one edge between them
+    rgb[:20, :20] = np.random.default_rng(1).integers(0, 255, (20, 20, 3))  # texture
+    labels = planes.regions(rgb, PlanesConfig())
+    left, right = labels[40, 10], labels[40, 70]
+    assert left > 0 and right > 0 and left != right
+    assert (labels[:20, :20] > 0).mean() < 0.2
+    assert (labels[:, 39:41] == 0).all()  # the edge belongs to no region
+
+
+def test_plane_fill_completes_a_region_from_its_edge_support():
+    h, w = 60, 80
+    x, y = np.meshgrid(np.arange(w) / w, np.arange(h) / w)
+    truth = 1.0 / (0.002 * x + 0.001 * y + 0.001)
+    labels = np.ones((h, w), np.int32)
+    support = np.zeros((h, w), np.float32)
+    support[:5], support[-5:] = truth[:5], truth[-5:]  # confirmed only along two edges
+    noisy = (truth * np.random.default_rng(2).uniform(0.8, 1.2, (h, w))).astype(np.float32)
+    conf = PlanesConfig(skip_top=False, min_spread=0.1)
+    out, filled = planes.plane_fill(noisy, support, labels, conf, np.random.default_rng(0), (1.0, 1e4))
+    assert filled.sum() == h * w - 10 * w
+    assert np.abs(out[filled] / truth[filled] - 1).max() < 1e-3
+    # a region touching the top row is left alone (the sky)
+    out2, filled2 = planes.plane_fill(noisy, support, labels, PlanesConfig(), np.random.default_rng(0),
+                                      (1.0, 1e4))
+    assert not filled2.any() and np.array_equal(out2, noisy)
+
+
+@pytest.fixture(scope="module")
+def blank_scene(tmp_path_factory):
+    """A weak synthetic scene whose depth maps are exact on textured pixels and on edges, ±20 % noise
+    on the weakly textured pixels away from edges (what the network does there), a far guess in the
+    sky."""
+    from patchrecon import sfm, views
+    from patchrecon.config import SfMConfig, ViewsConfig
+    from patchrecon.synthetic import generate
+
+    root = tmp_path_factory.mktemp("planes")
+    src = generate("weak", root / "scene", seed=3, num_views=6, width=160, height=120)
+    ws = Workspace(root / "ws")
+    sfm.main(SfMConfig(), src / "images", ws.root, sparse=src / "gt_colmap")
+    views.main(ViewsConfig(), ws.root)
+    scene = Scene.from_json(ws.scene_json)
+    rng = np.random.default_rng(4)
+    import cv2
+
+    for v in scene.views:
+        gt = read_pfm(src / "gt_depth" / f"{v.stem}.pfm")
+        weak = cv2.imread(str(src / "weak_masks" / f"{v.stem}.png"), cv2.IMREAD_GRAYSCALE) > 127
+        grey = cv2.GaussianBlur(cv2.imread(str(src / "images" / v.name), cv2.IMREAD_GRAYSCALE), (0, 0), 1.0)
+        edge_free = cv2.distanceTransform((cv2.Canny(grey, 8, 24) == 0).astype(np.uint8), cv2.DIST_L2, 3)
+        weak &= edge_free > 3  # the network is right on the photo's edges (shading, shadows), not between
+        d = np.where(weak, gt * rng.uniform(0.8, 1.2, gt.shape), gt).astype(np.float32)
+        d[gt <= 0] = v.depth_max * 0.98  # sky: a consistent far guess
+        write_pfm(ws.depth_path(v.stem), d)
+        write_pfm(ws.conf_path(v.stem), np.ones_like(d))
+    return src, ws, scene
+
+
+def _weak_within_1pc(ws, src, scene) -> float:
+    import cv2
+
+    good = total = 0
+    for v in scene.views:
+        d, gt = read_pfm(ws.depth_path(v.stem)), read_pfm(src / "gt_depth" / f"{v.stem}.pfm")
+        m = (cv2.imread(str(src / "weak_masks" / f"{v.stem}.png"), cv2.IMREAD_GRAYSCALE) > 127) & (gt > 0)
+        good += int((np.abs(d[m] / gt[m] - 1) < 0.01).sum())
+        total += int(m.sum())
+    return good / total
+
+
+def test_pass_completes_blank_surfaces_and_is_undone_when_off(blank_scene):
+    src, ws, scene = blank_scene
+    raw = {v.stem: read_pfm(ws.depth_path(v.stem)).copy() for v in scene.views}
+    before = _weak_within_1pc(ws, src, scene)
+    counts = planes.main(PlanesConfig(), ws, FusionConfig())
+    after = _weak_within_1pc(ws, src, scene)
+    assert counts["views"] == len(scene.views) and counts["filled_share"] > 0.2
+    assert after > before + 0.3, (before, after)  # measured 0.35 → 0.87
+    for v in scene.views:  # the network's maps are kept, bit for bit
+        assert np.array_equal(read_pfm(planes.NetworkMaps(ws.root).depth_path(v.stem)), raw[v.stem])
+    record = json.loads((ws.depth / planes.RECORD).read_text())
+    assert set(record["views"]) == {v.stem for v in scene.views}
+    # a second call finds its record and writes nothing
+    stamp = ws.depth_path(scene.views[0].stem).stat().st_mtime_ns
+    planes.main(PlanesConfig(), ws, FusionConfig())
+    assert ws.depth_path(scene.views[0].stem).stat().st_mtime_ns == stamp
+    # switched off: the network's maps are back
+    planes.main(PlanesConfig(enabled=False), ws, FusionConfig())
+    for v in scene.views:
+        assert np.array_equal(read_pfm(ws.depth_path(v.stem)), raw[v.stem])
+    assert not (ws.depth / planes.RECORD).exists()
+
+
+def test_pass_reruns_for_maps_the_depth_stage_rewrote(blank_scene):
+    src, ws, scene = blank_scene
+    planes.main(PlanesConfig(), ws, FusionConfig())
+    stem = scene.views[1].stem
+    fresh = read_pfm(planes.NetworkMaps(ws.root).depth_path(stem)) * 1.001  # the depth stage again
+    write_pfm(ws.depth_path(stem), fresh)
+    planes.main(PlanesConfig(), ws, FusionConfig())
+    assert np.array_equal(read_pfm(planes.NetworkMaps(ws.root).depth_path(stem)), fresh)
+    assert not np.array_equal(read_pfm(ws.depth_path(stem)), fresh)  # completed again
+
+
+def _pair(at_infinity: bool):
+    """Two views 0.5 apart (view 1 also turned by 3 degrees) of a smooth texture f, either at infinity
+    (a backdrop: view 1 sees it through the rotation only) or on the plane z = 5 (view 0's frame)."""
+    from patchrecon.fusion.store import MapStore
+    from patchrecon.scene import View
+
+    class Store(MapStore):
+        def __init__(self, scene, imgs, depths):
+            self.scene, self._imgs, self._depths = scene, imgs, depths
+
+        def depth(self, i):
+            return self._depths[i]
+
+        def colors(self, i):
+            return self._imgs[i].reshape(-1, 3)
+
+    h, w = 60, 80
+    K = np.array([[80.0, 0, 40], [0, 80, 30], [0, 0, 1]])
+    a = np.deg2rad(3)
+    R1 = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
+    t1 = -R1 @ np.array([0.5, 0, 0])
+    views = [View("a.png", w, h, K, np.hstack([np.eye(3), np.zeros((3, 1))]), 1.0, 100.0),
+             View("b.png", w, h, K, np.hstack([R1, t1[:, None]]), 1.0, 100.0)]
+
+    def f(u, v):  # grey levels of the texture at view 0's pixel (u, v)
+        return 120 + 50 * np.sin(u / 9.0) + 40 * np.cos(v / 7.0)
+
+    u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
+    rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T @ R1  # view 1's rays, world frame
+    if at_infinity:
+        p = rays @ K.T
+    else:
+        centre = np.array([0.5, 0, 0])
+        X = centre + rays * ((5.0 - centre[2]) / rays[..., 2])[..., None]
+        p = X @ K.T
+    img1 = f(p[..., 0] / p[..., 2], p[..., 1] / p[..., 2])
+    imgs = [np.repeat(g[..., None], 3, 2).astype(np.uint8) for g in (f(u, v), img1)]
+    depths = [np.full((h, w), 5.0, np.float32)] * 2
+    return Store(Scene(views), imgs, depths), depths[0]
+
+
+@pytest.mark.parametrize("at_infinity", [True, False])
+def test_sky_test_separates_infinity_from_a_surface(at_infinity):
+    store, depth = _pair(at_infinity)
+    labels = np.ones(depth.shape, np.int32)
+    found = planes.sky_labels(store, 0, [1], labels, depth, PlanesConfig())
+    assert found == ([1] if at_infinity else [])
