@@ -256,6 +256,9 @@ def depth_view(job: DepthJob, i: int) -> dict:
         return {"skipped": str(e)}
     depth, confidence = predict(job.model, inp, job.device, job.bf16, job.conf.confidence)
     dropped = drop_out_of_range(depth, confidence, inp.bounds, job.conf.keep_out_of_range)
+    from .planes import forget_network_maps
+
+    forget_network_maps(job.ws, job.scene.views[i].stem)
     write_view(output_paths(job.ws, job.scene.views[i]), depth, confidence, inp.K_ref)
     return {"dropped": dropped}
 

@@ -19,16 +19,16 @@ white floor, a wall, plaster): fusion keeps little of it. Per view, after every 
 
 Files: the network's maps are kept in ``depth/network/<stem>.{depth,conf}.pfm`` (the pass reads
 only those, so a rerun gives the same maps); ``depth/<stem>.*`` (PFM, preview, COLMAP maps) are
-rewritten; ``depth/planes.json`` records, per view, the size and time of the map it wrote: a map
-the depth stage rewrote since is the network's again and the pass reruns for all views. With the
-pass off, the network's maps are put back.
+rewritten; ``depth/planes.json`` records a finished pass and its settings. The depth stage removes a
+view's kept maps before it writes the view (``forget_network_maps``): a view without them holds the
+network's map, which is kept, and the pass reruns for all views. With the pass off, the network's
+maps are put back.
 """
 
 from __future__ import annotations
 
 import dataclasses
 import json
-import os
 import shutil
 from dataclasses import dataclass
 from pathlib import Path
@@ -261,25 +261,25 @@ def complete_view(store, i: int, sources: list[int], fusion: FusionConfig,
                                                  "sky": int(sky.sum()), "pixels": int(depth.size)}
 
 
-def _stamp(path: Path) -> list[int]:
-    st = path.stat()
-    return [st.st_mtime_ns, st.st_size]
-
-
 def _settings(conf: PlanesConfig, fusion: FusionConfig) -> dict:
     return {"planes": dataclasses.asdict(conf), "fusion": dataclasses.asdict(fusion)}
 
 
-def _keep_network_maps(ws: Workspace, scene: Scene, record: dict) -> bool:
-    """Copy every map the depth stage wrote since the last pass into ``depth/network/``; True when
-    any was copied (or none was kept yet)."""
-    net, done, changed = NetworkMaps(ws.root), record.get("views", {}), False
+def forget_network_maps(ws: Workspace, stem: str) -> None:
+    """The depth stage is about to write view ``stem``: its kept network maps are stale."""
+    net = NetworkMaps(ws.root)
+    for path in (net.depth_path(stem), net.conf_path(stem)):
+        path.unlink(missing_ok=True)
+
+
+def _keep_network_maps(ws: Workspace, scene: Scene) -> bool:
+    """Copy into ``depth/network/`` every map the depth stage wrote since the last pass (a view with
+    no kept copy: the depth stage removes it before it writes, ``forget_network_maps``); True when
+    any was copied."""
+    net, changed = NetworkMaps(ws.root), False
     for view in scene.views:
         path = ws.depth_path(view.stem)
-        if not path.exists():
-            continue
-        kept = net.depth_path(view.stem).exists() and net.conf_path(view.stem).exists()
-        if kept and done.get(view.stem) == _stamp(path):
+        if not path.exists() or (net.depth_path(view.stem).exists() and net.conf_path(view.stem).exists()):
             continue
         pairs = ((path, net.depth_path(view.stem)), (ws.conf_path(view.stem), net.conf_path(view.stem)))
         for src, dst in pairs:
@@ -291,29 +291,30 @@ def _keep_network_maps(ws: Workspace, scene: Scene, record: dict) -> bool:
 
 
 def restore_network_maps(ws: Workspace, scene: Scene) -> int:
-    """Put the network's maps back where the pass had written its own (the pass switched off)."""
+    """Put the network's maps back where the pass had written its own (the pass switched off) and
+    drop the kept copies; returns how many views."""
     from .depth import output_paths, write_view
 
-    record_path, net = ws.depth / RECORD, NetworkMaps(ws.root)
-    if not record_path.exists():
-        return 0
-    done, restored = json.loads(record_path.read_text()).get("views", {}), 0
+    net, restored = NetworkMaps(ws.root), 0
+    (ws.depth / RECORD).unlink(missing_ok=True)
     for view in scene.views:
-        path = ws.depth_path(view.stem)
-        if not (path.exists() and net.depth_path(view.stem).exists() and done.get(view.stem) == _stamp(path)):
+        if not (net.depth_path(view.stem).exists() and net.conf_path(view.stem).exists()):
             continue
         depth, conf = read_pfm(net.depth_path(view.stem)), read_pfm(net.conf_path(view.stem))
         write_view(output_paths(ws, view), depth, conf, view.scaled_K(depth.shape[1], depth.shape[0]))
+        forget_network_maps(ws, view.stem)
         restored += 1
-    os.remove(record_path)
     return restored
 
 
 def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None = None,
          overwrite: bool = False) -> dict:
     """The pass over every view with a depth map (``fusion``: the rule that confirms the support,
-    default FusionConfig()); skipped when its record shows the same maps and settings. Returns the
-    counts written to the summary."""
+    default FusionConfig()); skipped when its record shows a finished pass with the same settings
+    and no map the depth stage wrote since. Returns the counts written to the summary.
+
+    Interrupted anywhere, a rerun gives the uninterrupted result: the record is removed before the
+    first map is rewritten and written after the last; the network's maps are copied first."""
     from .depth import output_paths, write_view
     from .fusion import plan_views
     from .fusion.store import MapStore
@@ -331,7 +332,7 @@ def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None =
         record = json.loads(record_path.read_text()) if record_path.exists() else {}
     except (OSError, ValueError):
         record = {}
-    changed = _keep_network_maps(ws, scene, record)
+    changed = _keep_network_maps(ws, scene)
     if not (changed or overwrite) and record.get("settings") == _settings(conf, fusion):
         logger.info("planes: the depth maps already hold their planes and sky (--overwrite to redo)")
         return record.get("counts", {})
@@ -341,20 +342,20 @@ def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None =
     except PatchreconError as e:
         logger.warning(f"planes: skipped ({e})")
         return {}
-    totals, views = {"filled": 0, "sky": 0, "pixels": 0}, {}
+    record_path.unlink(missing_ok=True)
+    totals = {"filled": 0, "sky": 0, "pixels": 0}
     with timed() as info:
         for i, sources in plan.items():
             view = scene.views[i]
             depth, confidence, counts = complete_view(store, i, sources, fusion, conf)
             K = view.scaled_K(depth.shape[1], depth.shape[0])
             write_view(output_paths(ws, view), depth, confidence, K)
-            views[view.stem] = _stamp(ws.depth_path(view.stem))
             for k in totals:
                 totals[k] += counts[k]
-    counts = {"views": len(views), "filled_share": totals["filled"] / max(totals["pixels"], 1),
+    counts = {"views": len(plan), "filled_share": totals["filled"] / max(totals["pixels"], 1),
               "sky_share": totals["sky"] / max(totals["pixels"], 1), **info}
-    write_json_atomic(record_path, {"settings": _settings(conf, fusion), "views": views, "counts": counts})
-    logger.info(f"planes: {len(views)} views, {counts['filled_share']:.1%} of the pixels from planes, "
+    write_json_atomic(record_path, {"settings": _settings(conf, fusion), "counts": counts})
+    logger.info(f"planes: {len(plan)} views, {counts['filled_share']:.1%} of the pixels from planes, "
                 f"{counts['sky_share']:.1%} sky removed, {info['seconds']:.1f} s")
     ws.update_summary("planes", counts)
     return counts

@@ -53,8 +53,11 @@ def scene_without(scene: Scene, k: int) -> Scene:
 
 def prepare(ws: Workspace, k: int, out: Path, num_views: int) -> Workspace:
     """OUT/<stem of k>: images and sparse linked, the scene without k, the depth maps of the views
-    that did not use k as one of their ``num_views`` - 1 sources linked (the rest are computed later)."""
+    that did not use k as one of their ``num_views`` - 1 sources linked (the network's own maps where the
+planes pass kept them: the sub-workspace's depth stage runs that pass itself; the rest are computed
+later)."""
     from patchrecon.depth import output_paths
+    from patchrecon.planes import NetworkMaps
 
     scene = Scene.from_json(ws.scene_json)
     sub = Workspace(out / scene.views[k].stem)
@@ -64,10 +67,15 @@ def prepare(ws: Workspace, k: int, out: Path, num_views: int) -> Workspace:
         if not link.exists() and (ws.root / name).exists():
             link.symlink_to((ws.root / name).resolve())
     scene_without(scene, k).to_json(sub.scene_json)
+    network = NetworkMaps(ws.root)  # the network's own maps where the planes pass rewrote depth/
     for i, v in enumerate(scene.views):
         if i == k or k in v.sources[:num_views - 1]:
             continue
-        for src, dst in zip(output_paths(ws, v).values(), output_paths(sub, v).values(), strict=True):
+        sources = output_paths(ws, v)
+        for key, path in (("depth", network.depth_path(v.stem)), ("conf", network.conf_path(v.stem))):
+            if path.exists():
+                sources[key] = path
+        for src, dst in zip(sources.values(), output_paths(sub, v).values(), strict=True):
             dst.parent.mkdir(parents=True, exist_ok=True)
             if src.exists() and not dst.exists():
                 dst.symlink_to(src.resolve())

@@ -108,7 +108,7 @@ def test_pass_completes_blank_surfaces_and_is_undone_when_off(blank_scene):
     for v in scene.views:  # the network's maps are kept, bit for bit
         assert np.array_equal(read_pfm(planes.NetworkMaps(ws.root).depth_path(v.stem)), raw[v.stem])
     record = json.loads((ws.depth / planes.RECORD).read_text())
-    assert set(record["views"]) == {v.stem for v in scene.views}
+    assert record["counts"]["views"] == len(scene.views)
     # a second call finds its record and writes nothing
     stamp = ws.depth_path(scene.views[0].stem).stat().st_mtime_ns
     planes.main(PlanesConfig(), ws, FusionConfig())
@@ -125,6 +125,7 @@ def test_pass_reruns_for_maps_the_depth_stage_rewrote(blank_scene):
     planes.main(PlanesConfig(), ws, FusionConfig())
     stem = scene.views[1].stem
     fresh = read_pfm(planes.NetworkMaps(ws.root).depth_path(stem)) * 1.001  # the depth stage again
+    planes.forget_network_maps(ws, stem)
     write_pfm(ws.depth_path(stem), fresh)
     planes.main(PlanesConfig(), ws, FusionConfig())
     assert np.array_equal(read_pfm(planes.NetworkMaps(ws.root).depth_path(stem)), fresh)
@@ -178,3 +179,25 @@ def test_sky_test_separates_infinity_from_a_surface(at_infinity):
     labels = np.ones(depth.shape, np.int32)
     found = planes.sky_labels(store, 0, [1], labels, depth, PlanesConfig())
     assert found == ([1] if at_infinity else [])
+
+
+def test_an_interrupted_pass_reruns_to_the_uninterrupted_maps(blank_scene, monkeypatch):
+    src, ws, scene = blank_scene
+    planes.main(PlanesConfig(), ws, FusionConfig(), overwrite=True)
+    done = {v.stem: read_pfm(ws.depth_path(v.stem)).copy() for v in scene.views}
+    real, calls = planes.complete_view, []
+
+    def dies_at_the_third(*args, **kw):
+        calls.append(1)
+        if len(calls) == 3:
+            raise KeyboardInterrupt
+        return real(*args, **kw)
+
+    monkeypatch.setattr(planes, "complete_view", dies_at_the_third)
+    with pytest.raises(KeyboardInterrupt):
+        planes.main(PlanesConfig(tolerance=0.02), ws, FusionConfig())  # other settings: a new pass
+    assert not (ws.depth / planes.RECORD).exists()
+    monkeypatch.setattr(planes, "complete_view", real)
+    planes.main(PlanesConfig(), ws, FusionConfig())
+    for v in scene.views:
+        assert np.array_equal(read_pfm(ws.depth_path(v.stem)), done[v.stem])
