@@ -323,7 +323,14 @@ class PlanesConfig:
     splits the photo into edge-free regions, fits a plane (inverse depth affine in the pixel
     coordinates) to the pixels of each region that fusion's rule confirms on the network's maps,
     and gives the region's unconfirmed pixels the plane's depth; a region whose photo matches its
-    best sources better at infinity (rotation only) than at its depth is sky: no depth there."""
+    best sources better at infinity (rotation only) than at its depth is sky: no depth there.
+
+    Measured (shipped weights, pass off → on): held-out synthetic seed 973 (8 presets, never used to
+    choose anything) depth within 1 % 0.482 → 0.552, weak pixels 0.169 → 0.317, F@2 0.301 → 0.324
+    (7 presets up, noisy −0.003); seed 951: F@2 0.299 → 0.319, all 8 up; the demo (its thresholds
+    were chosen there) within 1 % 0.225 → 0.517, F@2 0.217 → 0.506; dinoSR 336k → 454k points, inside
+    its silhouettes 0.954 → 0.963; templeSR unchanged (no region is large and bright enough); Sceaux
+    1.53M → 1.63M points, lower-third coverage 0.507 → 0.515 (78 s for 11 views of 2000 px)."""
 
     enabled: bool = True
     """Run the pass (the network's own maps stay in ``depth/network/``)."""
