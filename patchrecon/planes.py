@@ -202,6 +202,15 @@ def warp_source(store, i: int, j: int, depth: np.ndarray | None) -> tuple[np.nda
     return values, inside
 
 
+def _median(values: np.ndarray) -> np.ndarray:
+    """Median over axis 0 of the finite values, NaN where none is (nanmedian without its warning)."""
+    out = np.full(values.shape[1:], np.nan)
+    some = np.isfinite(values).any(axis=0)
+    if some.any():
+        out[some] = np.nanmedian(values[:, some], axis=0)
+    return out
+
+
 def sky_labels(store, i: int, sources: list[int], labels: np.ndarray, depth: np.ndarray,
                conf: PlanesConfig) -> list[int]:
     """Labels of the regions of view ``i`` that match the best sources better at infinity than at
@@ -225,7 +234,7 @@ def sky_labels(store, i: int, sources: list[int], labels: np.ndarray, depth: np.
         mean[0][count < conf.min_support] = np.nan
         at_inf.append(mean[0])
         at_depth.append(mean[1])
-    inf, dep = np.nanmedian(np.array(at_inf), 0), np.nanmedian(np.array(at_depth), 0)
+    inf, dep = _median(np.array(at_inf)), _median(np.array(at_depth))
     with np.errstate(invalid="ignore"):
         sky = (inf < conf.sky_ratio * dep) & (dep - inf > conf.sky_margin) & top
     sky[0] = False
