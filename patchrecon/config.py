@@ -315,6 +315,41 @@ class SelfSupConfig:
 
 
 @dataclass
+class RefineConfig:
+    """Photometric refinement of the depth around the network's (``patchrecon.refine``), in the depth
+    stage's last pass: per pixel, depths d·(1 + k·step) for |k| ≤ ``steps`` scored by the NCC of a
+    ``window``² patch with the best sources; the best, refined by a parabola, where the photo has
+    texture and matches.
+
+    Measured (shipped weights, after the planes pass, min_gain 0): held-out synthetic seed 973 F@2
+    rich 0.444 → 0.622, facade 0.367 → 0.552, specular 0.431 → 0.605, noisy 0.423 → 0.566, lighting
+    0.402 → 0.555, hard 0.138 → 0.162, facade_weak 0.145 → 0.189, weak 0.245 → 0.255; the demo 0.506 →
+    0.523; templeSR's SfM points within 1 % of the depth 0.748 → 0.814, inside its silhouettes 0.953
+    → 0.973 (step, steps, window and max_cost were chosen there). Off by default because the real
+    scenes disagree: dinoSR's SfM points 0.779 → 0.736 (0.754 with min_gain 0.05; window 5, more
+    sources or min_gain 0.15 no better), Sceaux's lower-third coverage 0.515 → 0.505 (2.4M points
+    instead of 1.6M) and 290 s more for 11 views of 2000 px (the pass 78 → 368 s)."""
+
+    enabled: bool = False
+    """Run the refinement (``--set depth.refine.enabled=true``)."""
+    steps: int = 8
+    """Depths tried on each side of the current one."""
+    step: float = 0.0025
+    """Relative depth step (8 steps: ±2 %)."""
+    window: int = 7
+    """Patch side (pixels) of the NCC."""
+    sources: int = 3
+    """Best sources scored (the mean of the two best of them decides)."""
+    min_variance: float = 4.0
+    """Pixels whose patch variance (grey levels²) is below this keep their depth (no texture)."""
+    max_cost: float = 0.9
+    """Pixels whose best 1 − NCC is above this keep their depth."""
+    min_gain: float = 0.05
+    """Pixels whose best cost is not this much below the cost at their current depth keep it
+    (dinoSR 0.736 → 0.754 of its SfM points within 1 %, templeSR 0.814 → 0.813)."""
+
+
+@dataclass
 class PlanesConfig:
     """Planar completion and sky removal, the depth stage's last pass (``patchrecon.planes``).
 
@@ -407,6 +442,8 @@ class DepthConfig:
     F@2 mm does not move (rich 0.514 → 0.514, weak 0.206 → 0.205): the multi-view check decides."""
     planes: PlanesConfig = field(default_factory=PlanesConfig)
     """Planar completion and sky removal after the network (``depth.planes.enabled``)."""
+    refine: RefineConfig = field(default_factory=RefineConfig)
+    """Photometric refinement of the textured pixels after the planes (``depth.refine.enabled``, off)."""
 
 
 @dataclass

@@ -287,7 +287,7 @@ def main(conf: DepthConfig, model_conf: ModelConfig, ws: Path, overwrite: bool =
                                   "are written: rerun the same command to compute the rest")
     from . import planes
 
-    planes.main(conf.planes, ws, fusion, overwrite=overwrite)
+    planes.main(conf.planes, ws, fusion, overwrite=overwrite, refine=conf.refine)
     return ws.depth
 
 

@@ -1,5 +1,7 @@
 """Planar completion and sky removal: the depth stage's last pass (``depth.planes``, PlanesConfig).
 
+Then the other textured pixels are refined photometrically (``patchrecon.refine``, ``depth.refine``).
+
 The network's depth is right where the photos have texture and a mottled guess on blank surfaces (a
 white floor, a wall, plaster): fusion keeps little of it. Per view, after every view has its map:
 
@@ -36,7 +38,7 @@ from pathlib import Path
 import cv2
 import numpy as np
 
-from .config import FusionConfig, PlanesConfig
+from .config import FusionConfig, PlanesConfig, RefineConfig
 from .errors import PatchreconError
 from .io.pfm import read_pfm
 from .log import logger
@@ -245,10 +247,11 @@ def sky_labels(store, i: int, sources: list[int], labels: np.ndarray, depth: np.
 # one view, the workspace
 
 
-def complete_view(store, i: int, sources: list[int], fusion: FusionConfig,
-                  conf: PlanesConfig) -> tuple[np.ndarray, np.ndarray, dict]:
-    """View ``i``'s network depth with its planes filled in and its sky removed → (depth (H, W),
-    confidence (H, W), counts). ``store``: a MapStore over the network's maps."""
+def complete_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: PlanesConfig,
+                  refine: RefineConfig | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """View ``i``'s network depth with its planes filled in, its sky removed and its other textured
+    pixels refined (``patchrecon.refine``) → (depth (H, W), confidence (H, W), counts). ``store``: a
+    MapStore over the network's maps."""
     from .fusion import validated_depth
     from .fusion.store import MapStore
 
@@ -261,17 +264,25 @@ def complete_view(store, i: int, sources: list[int], fusion: FusionConfig,
     labels = dim_regions_removed(labels, rgb.max(axis=2), conf.min_brightness)
     bounds = (view.depth_min or 0.0, view.depth_max or np.inf)
     rng = np.random.default_rng(i)
-    out, filled = plane_fill(depth, support, labels, conf, rng, bounds)
+    out, filled = depth.copy(), np.zeros(depth.shape, bool)
+    if conf.enabled:
+        out, filled = plane_fill(depth, support, labels, conf, rng, bounds)
     sky = np.zeros(depth.shape, bool)
-    if conf.sky:
+    if conf.enabled and conf.sky:
         sky = np.isin(labels, sky_labels(store, i, sources, labels, out, conf))
         out[sky], confidence[sky] = 0, 0
-    return out.astype(np.float32), confidence, {"filled": int((filled & ~sky).sum()),
-                                                 "sky": int(sky.sum()), "pixels": int(depth.size)}
+    refined = 0
+    if refine is not None and refine.enabled:
+        from .refine import refine_view
+
+        out, refined = refine_view(store, i, sources, out, sky, refine)
+    return out.astype(np.float32), confidence, {"filled": int((filled & ~sky).sum()), "sky": int(sky.sum()),
+                                                 "refined": refined, "pixels": int(depth.size)}
 
 
-def _settings(conf: PlanesConfig, fusion: FusionConfig) -> dict:
-    return {"planes": dataclasses.asdict(conf), "fusion": dataclasses.asdict(fusion)}
+def _settings(conf: PlanesConfig, fusion: FusionConfig, refine: RefineConfig | None) -> dict:
+    return {"planes": dataclasses.asdict(conf), "fusion": dataclasses.asdict(fusion),
+            "refine": dataclasses.asdict(refine) if refine is not None else None}
 
 
 def forget_network_maps(ws: Workspace, stem: str) -> None:
@@ -317,10 +328,12 @@ def restore_network_maps(ws: Workspace, scene: Scene) -> int:
 
 
 def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None = None,
-         overwrite: bool = False) -> dict:
+         overwrite: bool = False, refine: RefineConfig | None = None) -> dict:
     """The pass over every view with a depth map (``fusion``: the rule that confirms the support,
-    default FusionConfig()); skipped when its record shows a finished pass with the same settings
-    and no map the depth stage wrote since. Returns the counts written to the summary.
+    default FusionConfig(); ``refine``: the photometric refinement after the planes, none by
+    default); skipped when its record shows a finished pass with the same settings and no map the
+    depth stage wrote since. Off (planes and refinement both): the network's maps are put back.
+    Returns the counts written to the summary.
 
     Interrupted anywhere, a rerun gives the uninterrupted result: the record is removed before the
     first map is rewritten and written after the last; the network's maps are copied first."""
@@ -330,7 +343,7 @@ def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None =
 
     ws = Workspace(ws) if not isinstance(ws, Workspace) else ws
     scene = Scene.from_json(ws.scene_json)
-    if not conf.enabled:
+    if not conf.enabled and not (refine is not None and refine.enabled):
         n = restore_network_maps(ws, scene)
         if n:
             logger.info(f"planes: off, the network's depth maps of {n} views put back")
@@ -342,7 +355,7 @@ def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None =
     except (OSError, ValueError):
         record = {}
     changed = _keep_network_maps(ws, scene)
-    if not (changed or overwrite) and record.get("settings") == _settings(conf, fusion):
+    if not (changed or overwrite) and record.get("settings") == _settings(conf, fusion, refine):
         logger.info("planes: the depth maps already hold their planes and sky (--overwrite to redo)")
         return record.get("counts", {})
     store = MapStore(NetworkMaps(ws.root), scene, capacity=fusion.num_sources + 2)  # no recomputed normals
@@ -352,19 +365,20 @@ def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None =
         logger.warning(f"planes: skipped ({e})")
         return {}
     record_path.unlink(missing_ok=True)
-    totals = {"filled": 0, "sky": 0, "pixels": 0}
+    totals = {"filled": 0, "sky": 0, "refined": 0, "pixels": 0}
     with timed() as info:
         for i, sources in plan.items():
             view = scene.views[i]
-            depth, confidence, counts = complete_view(store, i, sources, fusion, conf)
+            depth, confidence, counts = complete_view(store, i, sources, fusion, conf, refine)
             K = view.scaled_K(depth.shape[1], depth.shape[0])
             write_view(output_paths(ws, view), depth, confidence, K)
             for k in totals:
                 totals[k] += counts[k]
-    counts = {"views": len(plan), "filled_share": totals["filled"] / max(totals["pixels"], 1),
-              "sky_share": totals["sky"] / max(totals["pixels"], 1), **info}
-    write_json_atomic(record_path, {"settings": _settings(conf, fusion), "counts": counts})
+    counts = {"views": len(plan), **{f"{k}_share": totals[k] / max(totals["pixels"], 1)
+                                     for k in ("filled", "sky", "refined")}, **info}
+    write_json_atomic(record_path, {"settings": _settings(conf, fusion, refine), "counts": counts})
     logger.info(f"planes: {len(plan)} views, {counts['filled_share']:.1%} of the pixels from planes, "
-                f"{counts['sky_share']:.1%} sky removed, {info['seconds']:.1f} s")
+                f"{counts['sky_share']:.1%} sky removed, {counts['refined_share']:.1%} refined, "
+                f"{info['seconds']:.1f} s")
     ws.update_summary("planes", counts)
     return counts

@@ -132,8 +132,9 @@ def test_pass_reruns_for_maps_the_depth_stage_rewrote(blank_scene):
     assert not np.array_equal(read_pfm(ws.depth_path(stem)), fresh)  # completed again
 
 
-def _pair(at_infinity: bool):
-    """Two views 0.5 apart (view 1 also turned by 3 degrees) of a smooth texture f, either at infinity
+def _pair(at_infinity: bool, baseline: float = 0.5, period: float = 9.0):
+    """Two views ``baseline`` apart (view 1 also turned by 3 degrees) of a smooth texture f (``period``
+    px along x in view 0), either at infinity
     (a backdrop: view 1 sees it through the rotation only) or on the plane z = 5 (view 0's frame)."""
     from patchrecon.fusion.store import MapStore
     from patchrecon.scene import View
@@ -152,19 +153,19 @@ def _pair(at_infinity: bool):
     K = np.array([[80.0, 0, 40], [0, 80, 30], [0, 0, 1]])
     a = np.deg2rad(3)
     R1 = np.array([[np.cos(a), 0, np.sin(a)], [0, 1, 0], [-np.sin(a), 0, np.cos(a)]])
-    t1 = -R1 @ np.array([0.5, 0, 0])
+    t1 = -R1 @ np.array([baseline, 0, 0])
     views = [View("a.png", w, h, K, np.hstack([np.eye(3), np.zeros((3, 1))]), 1.0, 100.0),
              View("b.png", w, h, K, np.hstack([R1, t1[:, None]]), 1.0, 100.0)]
 
     def f(u, v):  # grey levels of the texture at view 0's pixel (u, v)
-        return 120 + 50 * np.sin(u / 9.0) + 40 * np.cos(v / 7.0)
+        return 120 + 50 * np.sin(u / period) + 40 * np.cos(v / 7.0)
 
     u, v = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
     rays = np.stack([u, v, np.ones_like(u)], -1) @ np.linalg.inv(K).T @ R1  # view 1's rays, world frame
     if at_infinity:
         p = rays @ K.T
     else:
-        centre = np.array([0.5, 0, 0])
+        centre = np.array([baseline, 0, 0])
         X = centre + rays * ((5.0 - centre[2]) / rays[..., 2])[..., None]
         p = X @ K.T
     img1 = f(p[..., 0] / p[..., 2], p[..., 1] / p[..., 2])
@@ -201,3 +202,14 @@ def test_an_interrupted_pass_reruns_to_the_uninterrupted_maps(blank_scene, monke
     planes.main(PlanesConfig(), ws, FusionConfig())
     for v in scene.views:
         assert np.array_equal(read_pfm(ws.depth_path(v.stem)), done[v.stem])
+
+
+def test_refinement_alone_runs_in_the_pass(blank_scene):
+    from patchrecon.config import RefineConfig
+
+    src, ws, scene = blank_scene
+    counts = planes.main(PlanesConfig(enabled=False), ws, FusionConfig(), refine=RefineConfig(enabled=True))
+    assert counts["filled_share"] == 0 and counts["refined_share"] > 0.01
+    assert planes.NetworkMaps(ws.root).depth_path(scene.views[0].stem).exists()
+    planes.main(PlanesConfig(enabled=False), ws, FusionConfig(), refine=RefineConfig(enabled=False))
+    assert not planes.NetworkMaps(ws.root).depth_path(scene.views[0].stem).exists()  # put back
