@@ -40,6 +40,8 @@ class RunOptions:
 
 
 STAGES = ("sfm", "views", "selfsupervise", "depth", "fuse", "mesh")
+SUMMARY_ROWS = ("sfm", "views", "selfsupervise", "depth", "planes", "fuse", "mesh")
+"""The summary's rows: the stages, and the depth stage's last pass (``patchrecon.planes``)."""
 
 
 def run(images: Path, out: Path, conf: PipelineConfig | None = None,
@@ -212,7 +214,7 @@ def print_summary(ws: Workspace) -> None:
     table = Table(title=f"patchrecon run → {ws.root}", show_lines=False)
     for col in ("stage", "result", "seconds", "peak MiB"):
         table.add_column(col)
-    for stage in STAGES:
+    for stage in SUMMARY_ROWS:
         info = summary.get(stage)
         if info is None:
             continue

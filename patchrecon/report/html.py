@@ -106,7 +106,9 @@ def _peak(summary: dict) -> float | None:
 def stage_table(summary: dict) -> str:
     """What each stage did (scalars only), its wall time and peak memory."""
     rows = []
-    for stage in ("sfm", "views", "selfsupervise", "depth", "fuse", "mesh"):
+    from ..pipeline import SUMMARY_ROWS
+
+    for stage in SUMMARY_ROWS:
         info = summary.get(stage)
         if info is None:
             continue
