@@ -108,7 +108,8 @@ def grown(labels: np.ndarray, radius: int = SUPPORT_RADIUS) -> np.ndarray:
 def fit_plane(x: np.ndarray, y: np.ndarray, q: np.ndarray, conf: PlanesConfig,
               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
     """RANSAC fit of q = a·x + b·y + c (q: inverse depth (N,), x, y (N,)), refined by least squares on
-    its inliers (relative error of 1/q below ``tolerance``) → (a, b, c) and the inlier mask (N,)."""
+    its inliers at ``tolerance`` and then at a third of it → (a, b, c), and the inlier mask (N,) of
+    the RANSAC plane (relative error of 1/q below ``tolerance``), which the acceptance tests use."""
     A = np.stack([x, y, np.ones_like(x)], 1)
     picks = rng.integers(0, len(q), size=(conf.iterations, 3))
     M, b = A[picks], q[picks]
