@@ -23,6 +23,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 
+from . import planes
 from .config import DepthConfig, ExecutorConfig, FusionConfig, ModelConfig
 from .data import read_image, resize_scale
 from .errors import PatchreconError
@@ -256,9 +257,7 @@ def depth_view(job: DepthJob, i: int) -> dict:
         return {"skipped": str(e)}
     depth, confidence = predict(job.model, inp, job.device, job.bf16, job.conf.confidence)
     dropped = drop_out_of_range(depth, confidence, inp.bounds, job.conf.keep_out_of_range)
-    from .planes import forget_network_maps
-
-    forget_network_maps(job.ws, job.scene.views[i].stem)
+    planes.forget_network_maps(job.ws, job.scene.views[i].stem)
     write_view(output_paths(job.ws, job.scene.views[i]), depth, confidence, inp.K_ref)
     return {"dropped": dropped}
 
@@ -285,8 +284,6 @@ def main(conf: DepthConfig, model_conf: ModelConfig, ws: Path, overwrite: bool =
             raise PatchreconError(f"depth: {len(result['lost'])} of {len(todo)} views lost ("
                                   f"{result['lost_reason']}): {', '.join(result['lost'][:10])}; the others "
                                   "are written: rerun the same command to compute the rest")
-    from . import planes
-
     planes.main(conf.planes, ws, fusion, overwrite=overwrite, refine=conf.refine)
     return ws.depth
 

@@ -82,12 +82,13 @@ def regions(rgb: np.ndarray, conf: PlanesConfig) -> np.ndarray:
 def dim_regions_removed(labels: np.ndarray, brightest: np.ndarray, level: float) -> np.ndarray:
     """``labels`` without the regions whose median brightest channel (``brightest`` (H, W)) is below
     ``level``: a dim backdrop has too little signal for a plane (templeSR's black cloth)."""
-    out = labels.copy()
-    for r in np.unique(labels[labels > 0]):
-        region = labels == r
-        if np.median(brightest[region]) < level:
-            out[region] = 0
-    return out
+    from scipy import ndimage
+
+    ids = np.unique(labels[labels > 0])
+    if not len(ids):
+        return labels
+    dim = ids[np.asarray(ndimage.median(brightest, labels, ids)) < level]
+    return np.where(np.isin(labels, dim), 0, labels).astype(labels.dtype)
 
 
 def grown(labels: np.ndarray, radius: int = SUPPORT_RADIUS) -> np.ndarray:
@@ -172,37 +173,32 @@ def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf:
 # sky
 
 
-def _grey(store, i: int) -> np.ndarray:
-    shape = store.depth(i).shape
-    rgb = store.colors(i).reshape(*shape, 3)
-    return cv2.GaussianBlur(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32), (0, 0), 1.0)
-
-
-def warp_source(store, i: int, j: int, depth: np.ndarray | None) -> tuple[np.ndarray, np.ndarray]:
+def warp_source(store, i: int, j: int, depth: np.ndarray | None,
+                rays: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Source ``j``'s grey photo sampled at view ``i``'s pixels seen at ``depth`` (H, W) of view i,
-    or at infinity (None) → (values (H, W) float32, inside (H, W) bool)."""
-    scene = store.scene
-    vi, vj = scene.views[i], scene.views[j]
+    or at infinity (None: the rotation only) → (values (H, W) float32, inside (H, W) bool).
+    ``rays``: view i's ``normals.pixel_rays`` when the caller has them (several depths, one view)."""
+    from .fusion.geometry import inside_image, project, relative_pose, rigid
+    from .normals import pixel_rays
+
+    vi, vj = store.scene.views[i], store.scene.views[j]
     h, w = store.depth(i).shape
     hj, wj = store.depth(j).shape
-    Ki, Kj = vi.scaled_K(w, h), vj.scaled_K(wj, hj)
-    px, py = np.meshgrid(np.arange(w, dtype=np.float64), np.arange(h, dtype=np.float64))
-    rays = np.stack([px, py, np.ones_like(px)], -1) @ np.linalg.inv(Ki).T
+    if rays is None:
+        rays = pixel_rays(vi.scaled_K(w, h), h, w)
+    R, t = relative_pose(vj.cam_from_world, vi.cam_from_world)
+    P = rays.reshape(-1, 3).T
     if depth is None:
-        xc = rays @ (vj.R @ vi.R.T).T
+        Q = np.asarray(R, np.float32) @ P
     else:
-        world = (rays * depth[..., None] - vi.t) @ vi.R
-        xc = world @ vj.R.T + vj.t
-    p = xc @ Kj.T
-    z = p[..., 2]
-    front = z > 1e-9
-    u = np.where(front, p[..., 0] / np.where(front, z, 1), -1)
-    v = np.where(front, p[..., 1] / np.where(front, z, 1), -1)
-    inside = front & (u >= 0) & (u <= wj - 1) & (v >= 0) & (v <= hj - 1)
+        Q = rigid(R, t, P * depth.reshape(1, -1).astype(np.float32))
+    u, v, _ = project(Q, vj.scaled_K(wj, hj))
+    inside = inside_image(u, v, hj, wj)
     if depth is not None:
-        inside &= depth > 0
-    values = cv2.remap(_grey(store, j), u.astype(np.float32), v.astype(np.float32), cv2.INTER_LINEAR)
-    return values, inside
+        inside &= depth.ravel() > 0
+    u, v = np.where(inside, u, -1), np.where(inside, v, -1)
+    values = cv2.remap(store.grey(j), u.reshape(h, w), v.reshape(h, w), cv2.INTER_LINEAR)
+    return values, inside.reshape(h, w)
 
 
 def _median(values: np.ndarray) -> np.ndarray:
@@ -223,7 +219,7 @@ def sky_labels(store, i: int, sources: list[int], labels: np.ndarray, depth: np.
         return []
     top = np.zeros(n, bool)
     top[labels[0]] = True  # the sky is above: a region below it with a noisy depth matches nothing
-    ref, flat = _grey(store, i), labels.ravel()
+    ref, flat = store.grey(i), labels.ravel()
     at_inf, at_depth = [], []
     for j in sources[:SKY_SOURCES]:
         costs = []
@@ -254,24 +250,19 @@ def complete_view(store, i: int, sources: list[int], fusion: FusionConfig, conf:
     pixels refined (``patchrecon.refine``) → (depth (H, W), confidence (H, W), counts). ``store``: a
     MapStore over the network's maps."""
     from .fusion import validated_depth
-    from .fusion.store import MapStore
 
-    assert isinstance(store, MapStore)
     view, depth = store.scene.views[i], store.depth(i)
     confidence = store.confidence(i, depth.shape).copy()
-    support, _ = validated_depth(store, i, sources, fusion)
-    rgb = store.colors(i).reshape(*depth.shape, 3)
-    labels = regions(rgb, conf)
-    labels = dim_regions_removed(labels, rgb.max(axis=2), conf.min_brightness)
-    bounds = (view.depth_min or 0.0, view.depth_max or np.inf)
-    rng = np.random.default_rng(i)
-    out, filled = depth.copy(), np.zeros(depth.shape, bool)
+    out, filled, sky = depth.copy(), np.zeros(depth.shape, bool), np.zeros(depth.shape, bool)
     if conf.enabled:
-        out, filled = plane_fill(depth, support, labels, conf, rng, bounds)
-    sky = np.zeros(depth.shape, bool)
-    if conf.enabled and conf.sky:
-        sky = np.isin(labels, sky_labels(store, i, sources, labels, out, conf))
-        out[sky], confidence[sky] = 0, 0
+        support, _ = validated_depth(store, i, sources, fusion)
+        rgb = store.colors(i).reshape(*depth.shape, 3)
+        labels = dim_regions_removed(regions(rgb, conf), rgb.max(axis=2), conf.min_brightness)
+        bounds = (view.depth_min or 0.0, view.depth_max or np.inf)
+        out, filled = plane_fill(depth, support, labels, conf, np.random.default_rng(i), bounds)
+        if conf.sky:
+            sky = np.isin(labels, sky_labels(store, i, sources, labels, out, conf))
+            out[sky], confidence[sky] = 0, 0
     refined = 0
     if refine is not None and refine.enabled:
         from .refine import refine_view

@@ -40,9 +40,10 @@ def refine_view(store, i: int, sources: list[int], depth: np.ndarray, fixed: np.
                 conf: RefineConfig) -> tuple[np.ndarray, int]:
     """``depth`` (H, W) of view ``i`` refined where the photos allow (``fixed`` (H, W) bool: pixels
     left alone) → (depth (H, W) float32, refined pixels). ``store``: the workspace's maps."""
-    from .planes import _grey, warp_source
+    from .normals import pixel_rays
+    from .planes import warp_source
 
-    ref = _grey(store, i)
+    ref = store.grey(i)
     ref_mean = _box(ref, conf.window)
     ref_var = _box(ref * ref, conf.window) - ref_mean * ref_mean
     todo = (depth > 0) & ~fixed & (ref_var > conf.min_variance)
@@ -50,12 +51,13 @@ def refine_view(store, i: int, sources: list[int], depth: np.ndarray, fixed: np.
         return depth.astype(np.float32), 0
     d = depth.astype(np.float64)
     shape = depth.shape
+    rays = pixel_rays(store.scene.views[i].scaled_K(shape[1], shape[0]), *shape)  # once, for every depth
     best_c = np.full(shape, np.inf, np.float32)
     best_k = np.zeros(shape, np.int32)
     left, right, prev = (np.full(shape, np.inf, np.float32) for _ in range(3))
     for k in range(-conf.steps, conf.steps + 1):
         dk = d * (1 + k * conf.step)  # every pixel moves: the patches of the refined ones stay whole
-        per = [patch_cost(ref, ref_mean, ref_var, *warp_source(store, i, j, dk), conf.window)
+        per = [patch_cost(ref, ref_mean, ref_var, *warp_source(store, i, j, dk, rays), conf.window)
                for j in sources[:conf.sources]]
         per = np.sort(np.stack(per), axis=0)
         cost = per[:2].mean(axis=0) if len(per) > 1 else per[0]

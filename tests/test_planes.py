@@ -2,6 +2,7 @@
 a synthetic scene whose blank surfaces carry noise instead of depth."""
 
 import json
+from pathlib import Path
 
 import numpy as np
 import pytest
@@ -140,8 +141,9 @@ def _pair(at_infinity: bool, baseline: float = 0.5, period: float = 9.0):
     from patchrecon.scene import View
 
     class Store(MapStore):
-        def __init__(self, scene, imgs, depths):
-            self.scene, self._imgs, self._depths = scene, imgs, depths
+        def __init__(self, scene, imgs, depths):  # maps in memory, no workspace behind them
+            super().__init__(Workspace(Path("unused")), scene)
+            self._imgs, self._depths = imgs, depths
 
         def depth(self, i):
             return self._depths[i]

@@ -77,6 +77,14 @@ class MapStore:
             img = cv2.resize(img, (shape[1], shape[0]), interpolation=cv2.INTER_AREA)
         return cv2.cvtColor(img, cv2.COLOR_BGR2RGB).reshape(-1, 3)
 
+    def grey(self, i: int) -> np.ndarray:
+        """(H, W) float32 grey photo at the depth map's size, blurred by 1 px (the planes pass's and
+        the refinement's photometric tests)."""
+        def make():
+            rgb = self.colors(i).reshape(*self.depth(i).shape, 3)
+            return cv2.GaussianBlur(cv2.cvtColor(rgb, cv2.COLOR_RGB2GRAY).astype(np.float32), (0, 0), 1.0)
+        return self._cached("grey", i, make)
+
     def has_signal(self, i: int, level: float) -> np.ndarray:
         """(H·W,) bool: the pixel's brightest channel is above ``level`` grey levels (0: every pixel).
         Underexposed pixels carry no reliable photometric signal: their depth is the network's guess
