@@ -328,7 +328,8 @@ class RefineConfig:
     → 0.973 (step, steps, window and max_cost were chosen there). Off by default because the real
     scenes disagree: dinoSR's SfM points 0.779 → 0.736 (0.754 with min_gain 0.05; window 5, more
     sources or min_gain 0.15 no better), Sceaux's lower-third coverage 0.515 → 0.505 (2.4M points
-    instead of 1.6M) and 290 s more for 11 views of 2000 px (the pass 78 → 368 s)."""
+    instead of 1.6M) and a slower pass for 11 views of 2000 px (78 → 368 s; 200 s with the cached
+    rays and grey photos and min_gain 0.05)."""
 
     enabled: bool = False
     """Run the refinement (``--set depth.refine.enabled=true``)."""
