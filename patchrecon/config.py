@@ -317,26 +317,30 @@ class SelfSupConfig:
 @dataclass
 class RefineConfig:
     """Photometric refinement of the depth around the network's (``patchrecon.refine``), in the depth
-    stage's last pass: per pixel, depths d·(1 + k·step) for |k| ≤ ``steps`` scored by the NCC of a
-    ``window``² patch with the best sources; the best, refined by a parabola, where the photo has
-    texture and matches.
+    stage's last pass, PatchMatch-like: ``rounds`` rounds of propagation (each pixel tries its
+    neighbours' depths ``propagate`` pixels away) and search (depths d·(1 + k·step), |k| ≤ ``steps``,
+    the best refined by a parabola), every depth scored by the NCC of a ``window``² patch with the
+    best sources, where the photo has texture and matches.
 
-    Measured (shipped weights, after the planes pass, min_gain 0): held-out synthetic seed 973 F@2
-    rich 0.444 → 0.622, facade 0.367 → 0.552, specular 0.431 → 0.605, noisy 0.423 → 0.566, lighting
-    0.402 → 0.555, hard 0.138 → 0.162, facade_weak 0.145 → 0.189, weak 0.245 → 0.255; the demo 0.506 →
-    0.523; templeSR's SfM points within 1 % of the depth 0.748 → 0.814, inside its silhouettes 0.953
-    → 0.973 (step, steps, window and max_cost were chosen there). Off by default because the real
-    scenes disagree: dinoSR's SfM points 0.779 → 0.736 (0.754 with min_gain 0.05; window 5, more
-    sources or min_gain 0.15 no better), Sceaux's lower-third coverage 0.515 → 0.505 (2.4M points
-    instead of 1.6M) and a slower pass for 11 views of 2000 px (78 → 368 s; 200 s with the cached
-    rays and grey photos and min_gain 0.05)."""
+    Measured with the shipped weights after the planes pass (off → these defaults): held-out
+    synthetic seed 973 (8 views 320×240, never used for a choice) F@2 0.324 → 0.465 over the 8
+    presets (rich 0.444 → 0.680, facade 0.367 → 0.578, specular 0.431 → 0.665, noisy 0.423 → 0.597,
+    lighting 0.402 → 0.601, hard 0.138 → 0.154, facade_weak 0.145 → 0.191, weak 0.245 → 0.253),
+    depth within 1 % 0.552 → 0.572, but weak pixels within 1 % 0.317 → 0.303; the SfM points within
+    1 % of the depth on templeSR 0.768 → 0.931 and dinoSR 0.784 → 0.903 (the settings were chosen
+    there: the search alone, ±2 %, gave 0.81 / 0.75; propagation from 4 and 12 px in 6 rounds of
+    ±0.5 % made the difference), their clouds 232k → 294k points, 0.948 → 0.974 inside the
+    silhouettes, and 461k → 578k, 0.963 → 0.973."""
 
-    enabled: bool = False
-    """Run the refinement (``--set depth.refine.enabled=true``)."""
-    steps: int = 8
-    """Depths tried on each side of the current one."""
+    enabled: bool = True
+    """Run the refinement (``--set depth.refine.enabled=false`` leaves the depth as it is)."""
+    steps: int = 2
+    """Depths tried on each side of the current one. A best at either end is not taken, so a round
+    moves a depth by less than steps · step (taking it: dinoSR 0.903 → 0.887 of its SfM points
+    within 1 %; 4 steps in 4 rounds, with min_gain 0.05: templeSR 0.900, dinoSR 0.880 against 0.898
+    / 0.895 with 2)."""
     step: float = 0.0025
-    """Relative depth step (8 steps: ±2 %)."""
+    """Relative depth step (2 steps: ±0.5 % a round)."""
     window: int = 7
     """Patch side (pixels) of the NCC."""
     sources: int = 3
@@ -345,9 +349,17 @@ class RefineConfig:
     """Pixels whose patch variance (grey levels²) is below this keep their depth (no texture)."""
     max_cost: float = 0.9
     """Pixels whose best 1 − NCC is above this keep their depth."""
-    min_gain: float = 0.05
-    """Pixels whose best cost is not this much below the cost at their current depth keep it
-    (dinoSR 0.736 → 0.754 of its SfM points within 1 %, templeSR 0.814 → 0.813)."""
+    min_gain: float = 0.0
+    """Pixels whose best cost is not this much below the cost at their current depth keep it (0.05:
+    templeSR 0.931 → 0.910, dinoSR 0.903 → 0.898 of the SfM points within 1 %)."""
+    propagate: tuple[int, ...] = (4, 12)
+    """Before the search, every pixel tries the depths of its neighbours this many pixels away
+    (left, right, up, down) and keeps the best that lowers its cost (empty: none)."""
+    rounds: int = 6
+    """Propagation and search, this many times."""
+    budget: float = 2.0
+    """Megapixel-rounds per view: a map of P megapixels gets min(rounds, ⌊budget / P⌋) rounds, at
+    least one (0: always ``rounds``)."""
 
 
 @dataclass
@@ -605,8 +617,10 @@ class PipelineConfig:
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
     "fast": {"selfsup.steps": 40, "depth.max_image_size": 640, "mesh.depth": 8,
-             "selfsup.height": 128, "selfsup.width": 160, "selfsup.max_image_size": 320},
-    "quality": {"selfsup.steps": 400, "selfsup.max_minutes": 30.0, "mesh.depth": 10},
+             "selfsup.height": 128, "selfsup.width": 160, "selfsup.max_image_size": 320,
+             "depth.refine.rounds": 2},
+    "quality": {"selfsup.steps": 400, "selfsup.max_minutes": 30.0, "mesh.depth": 10,
+                "depth.refine.budget": 0.0},
 }
 
 

@@ -173,26 +173,37 @@ def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf:
 # sky
 
 
-def warp_source(store, i: int, j: int, depth: np.ndarray | None,
-                rays: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Source ``j``'s grey photo sampled at view ``i``'s pixels seen at ``depth`` (H, W) of view i,
-    or at infinity (None: the rotation only) → (values (H, W) float32, inside (H, W) bool).
-    ``rays``: view i's ``normals.pixel_rays`` when the caller has them (several depths, one view)."""
-    from .fusion.geometry import inside_image, project, relative_pose, rigid
+def turned_rays(store, i: int, j: int, rays: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """View ``i``'s pixel rays in source ``j``'s frame, (3, H·W) float32, and view i's centre there
+    (3,): a point at depth d is rays·d + centre. ``rays``: view i's ``normals.pixel_rays`` when the
+    caller has them."""
+    from .fusion.geometry import relative_pose
     from .normals import pixel_rays
 
-    vi, vj = store.scene.views[i], store.scene.views[j]
+    h, w = store.depth(i).shape
+    if rays is None:
+        rays = pixel_rays(store.scene.views[i].scaled_K(w, h), h, w)
+    R, t = relative_pose(store.scene.views[j].cam_from_world, store.scene.views[i].cam_from_world)
+    return np.asarray(R, np.float32) @ rays.reshape(-1, 3).T, np.asarray(t, np.float32)
+
+
+def warp_source(store, i: int, j: int, depth: np.ndarray | None,
+                turned: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Source ``j``'s grey photo sampled at view ``i``'s pixels seen at ``depth`` (H, W) of view i,
+    or at infinity (None: the rotation only) → (values (H, W) float32, inside (H, W) bool).
+    ``turned``: ``turned_rays(store, i, j)`` when the caller has them (several depths, one pair)."""
+    from .fusion.geometry import inside_image, project
+
     h, w = store.depth(i).shape
     hj, wj = store.depth(j).shape
-    if rays is None:
-        rays = pixel_rays(vi.scaled_K(w, h), h, w)
-    R, t = relative_pose(vj.cam_from_world, vi.cam_from_world)
-    P = rays.reshape(-1, 3).T
+    rays, centre = turned if turned is not None else turned_rays(store, i, j)
     if depth is None:
-        Q = np.asarray(R, np.float32) @ P
+        Q = rays
     else:
-        Q = rigid(R, t, P * depth.reshape(1, -1).astype(np.float32))
-    u, v, _ = project(Q, vj.scaled_K(wj, hj))
+        Q = rays * depth.reshape(1, -1).astype(np.float32)
+        for k in range(3):
+            Q[k] += centre[k]
+    u, v, _ = project(Q, store.scene.views[j].scaled_K(wj, hj))
     inside = inside_image(u, v, hj, wj)
     if depth is not None:
         inside &= depth.ravel() > 0
@@ -222,9 +233,9 @@ def sky_labels(store, i: int, sources: list[int], labels: np.ndarray, depth: np.
     ref, flat = store.grey(i), labels.ravel()
     at_inf, at_depth = [], []
     for j in sources[:SKY_SOURCES]:
-        costs = []
+        costs, turned = [], turned_rays(store, i, j)
         for d in (None, depth):
-            values, inside = warp_source(store, i, j, d)
+            values, inside = warp_source(store, i, j, d, turned)
             costs.append((np.abs(values - ref).ravel(), inside.ravel()))
         both = costs[0][1] & costs[1][1]
         count = np.bincount(flat[both], minlength=n)

@@ -30,7 +30,14 @@ import torch
 from patchrecon import depth as dp
 from patchrecon import fusion
 from patchrecon.cli import main as cli_main
-from patchrecon.config import DepthConfig, ExecutorConfig, FusionConfig, ModelConfig, PlanesConfig
+from patchrecon.config import (
+    DepthConfig,
+    ExecutorConfig,
+    FusionConfig,
+    ModelConfig,
+    PlanesConfig,
+    RefineConfig,
+)
 from patchrecon.errors import PatchreconError
 from patchrecon.executor import LocalExecutor, make_executor
 from patchrecon.io.pfm import read_pfm
@@ -89,8 +96,9 @@ def scene_ws(tmp_path_factory) -> Path:
 
 
 def _depth_conf() -> DepthConfig:
-    """The depth stage alone (the planes pass after it is tested in test_planes)."""
-    return DepthConfig(weights="default", num_views=3, planes=PlanesConfig(enabled=False))
+    """The depth stage alone (the planes and refinement pass after it: test_planes, test_refine)."""
+    return DepthConfig(weights="default", num_views=3, planes=PlanesConfig(enabled=False),
+                       refine=RefineConfig(enabled=False))
 
 
 def _maps(ws: Path) -> dict[str, np.ndarray]:

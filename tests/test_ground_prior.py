@@ -12,7 +12,7 @@ import pytest
 import torch
 
 from patchrecon import depth as dp
-from patchrecon.config import DepthConfig, ModelConfig, ViewsConfig
+from patchrecon.config import DepthConfig, ModelConfig, RefineConfig, ViewsConfig
 from patchrecon.io.pfm import read_pfm
 from patchrecon.models import build_model
 from patchrecon.scene import Scene
@@ -114,7 +114,8 @@ def test_the_depth_stage_keeps_ground_depths_below_the_views_near_end(tmp_path: 
     inp = dp.view_inputs(Workspace(ws), scene, 0, DepthConfig(num_views=3, ground_prior=True), None)
     lo, hi = inp.pixel_range
     assert hi[-1].max() < view.depth_min and lo[0].min() == pytest.approx(view.depth_min)
-    conf = DepthConfig(weights="none", bf16=False, num_views=3, ground_prior=True)
+    conf = DepthConfig(weights="none", bf16=False, num_views=3, ground_prior=True,
+                       refine=RefineConfig(enabled=False))  # the network's own maps
     dp.main(conf, tiny_conf().model, ws)
     d = read_pfm(ws / "depth" / f"{view.stem}.depth.pfm")
     bottom = d[-4:]

@@ -1,6 +1,8 @@
 """Photometric refinement (patchrecon.refine): depths 1.5 % off on a textured plane come back to it;
 flat and fixed pixels keep theirs."""
 
+import dataclasses
+
 import numpy as np
 
 from patchrecon.config import RefineConfig
@@ -15,8 +17,8 @@ def test_refinement_finds_the_textured_plane_and_leaves_the_rest():
     start = np.full((h, w), 5.0 * 1.015, np.float32)
     fixed = np.zeros((h, w), bool)
     fixed[:, :10] = True
-    # min_gain 0: 1.5 % is a 0.36 px shift here, the NCC gains less than the default 0.05
-    out, n = refine_view(store, 0, [1], start, fixed, RefineConfig(min_gain=0.0))
+    conf = RefineConfig(steps=8, propagate=(), rounds=1)  # the search alone, ±2 %
+    out, n = refine_view(store, 0, [1], start, fixed, conf)
     inner = np.zeros((h, w), bool)
     inner[8:-8, 20:-20] = True  # seen by the source, away from the patch borders
     err = np.abs(out / 5.0 - 1)
@@ -32,3 +34,20 @@ def test_flat_photo_keeps_its_depth():
     start = np.full(truth.shape, 5.1, np.float32)
     out, n = refine_view(store, 0, [1], start, np.zeros(truth.shape, bool), RefineConfig())
     assert n == 0 and np.array_equal(out, start)
+
+
+def test_propagation_mends_a_block_beyond_the_search_range():
+    store, truth = _pair(at_infinity=False, baseline=1.5, period=2.5)
+    start = truth.copy()
+    start[24:36, 34:46] *= 1.08  # 8 % off: the search (±0.5 % a round) cannot walk there in 2 rounds
+    block = np.zeros(truth.shape, bool)
+    block[24:36, 34:46] = True
+    fixed = np.zeros(truth.shape, bool)
+    conf = RefineConfig(steps=2, rounds=2, propagate=())
+    without, _ = refine_view(store, 0, [1], start, fixed, conf)
+    mended, n = refine_view(store, 0, [1], start, fixed, dataclasses.replace(conf, propagate=(4, 12)))
+    err = lambda d: np.abs(d[block] / 5.0 - 1)  # noqa: E731
+    # measured: without propagation the block stays near 8 % (median ≥ 0.07), with it 0.0 %
+    assert np.median(err(without)) > 0.06
+    assert np.median(err(mended)) < 0.002 and (err(mended) < 0.005).mean() > 0.95 and n >= block.sum()
+

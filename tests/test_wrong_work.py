@@ -14,7 +14,7 @@ import torch
 
 from patchrecon import depth as dp
 from patchrecon.cli import main
-from patchrecon.config import DepthConfig, ModelConfig
+from patchrecon.config import DepthConfig, ModelConfig, RefineConfig
 from patchrecon.io.pfm import read_pfm
 from patchrecon.models import build_model, fasttaps
 from patchrecon.pipeline import STAGES
@@ -48,7 +48,8 @@ class RampNet(torch.nn.Module):
 def _ramp_run(ws: Path, monkeypatch, keep: bool) -> None:
     model_conf = tiny_conf().model
     monkeypatch.setattr(dp, "load_weights", lambda *a, **k: Weights(RampNet(), model_conf, "ramp"))
-    dp.main(DepthConfig(weights="none", bf16=False, num_views=3, keep_out_of_range=keep), model_conf, ws,
+    dp.main(DepthConfig(weights="none", bf16=False, num_views=3, keep_out_of_range=keep,
+                        refine=RefineConfig(enabled=False)), model_conf, ws,
             overwrite=True)
 
 
@@ -87,7 +88,8 @@ def test_bf16_depth_maps_match_fp32_with_the_shipped_network(ws: Path, tmp_path:
         pytest.skip("this CPU has no bf16 (AVX-512-bf16 / AMX): the bf16 path cannot run here")
     maps = {}
     for bf16 in (False, True):
-        dp.main(DepthConfig(weights="default", bf16=bf16, num_views=3), ModelConfig(), ws, overwrite=True)
+        conf = DepthConfig(weights="default", bf16=bf16, num_views=3, refine=RefineConfig(enabled=False))
+        dp.main(conf, ModelConfig(), ws, overwrite=True)
         assert json.loads((ws / "summary.json").read_text())["depth"]["computed"] == 4
         maps[bf16] = [read_pfm(ws / "depth" / f"{i:03d}.depth.pfm") for i in range(4)]
     for v, (a, b) in enumerate(zip(maps[False], maps[True], strict=True)):
