@@ -278,7 +278,9 @@ def complete_view(store, i: int, sources: list[int], fusion: FusionConfig, conf:
     if refine is not None and refine.enabled:
         from .refine import refine_view
 
-        out, refined = refine_view(store, i, sources, out, sky, refine)
+        out, refined, photometric = refine_view(store, i, sources, out, sky, refine)
+        if refine.confidence:
+            confidence = confidence * photometric
     return out.astype(np.float32), confidence, {"filled": int((filled & ~sky).sum()), "sky": int(sky.sum()),
                                                  "refined": refined, "pixels": int(depth.size)}
 

@@ -65,9 +65,11 @@ def _cost(store, i, sources, dk, rays, ref, ref_mean, ref_var, conf) -> np.ndarr
     return np.partition(per, 1, axis=0)[:2].mean(axis=0)
 
 
-def propagate(store, i, sources, d, todo, rays, ref, ref_mean, ref_var, conf) -> tuple[np.ndarray, int]:
-    """PatchMatch-like propagation: every pixel of ``todo`` tries its neighbours' depths at the
-    ``conf.propagate`` offsets and keeps the best that lowers its cost by ``min_gain``."""
+def propagate(store, i: int, sources: list[int], d: np.ndarray, todo: np.ndarray, rays, ref, ref_mean,
+              ref_var, conf: RefineConfig) -> np.ndarray:
+    """PatchMatch-like propagation: every pixel of ``todo`` (H, W) tries its neighbours' depths in
+    ``d`` (H, W) at the ``conf.propagate`` offsets and keeps the best where it matches and lowers its
+    cost by ``min_gain`` → depth (H, W)."""
     best = d.copy()
     best_c = _cost(store, i, sources, d, rays, ref, ref_mean, ref_var, conf)
     start_c = best_c.copy()
@@ -78,13 +80,15 @@ def propagate(store, i, sources, d, todo, rays, ref, ref_mean, ref_var, conf) ->
             better = (c < best_c) & (cand > 0)
             best[better], best_c[better] = cand[better], c[better]
     use = todo & (start_c - best_c > conf.min_gain) & (best_c < conf.max_cost)
-    return np.where(use, best, d), int(use.sum())
+    return np.where(use, best, d)
 
 
 def refine_view(store, i: int, sources: list[int], depth: np.ndarray, fixed: np.ndarray,
-                conf: RefineConfig) -> tuple[np.ndarray, int]:
+                conf: RefineConfig) -> tuple[np.ndarray, int, np.ndarray]:
     """``depth`` (H, W) of view ``i`` refined where the photos allow (``fixed`` (H, W) bool: pixels
-    left alone) → (depth (H, W) float32, refined pixels). ``store``: the workspace's maps."""
+    left alone) → (depth (H, W) float32, refined pixels, photometric confidence (H, W) float32: 1 −
+    cost / 2 at the final depth on the textured pixels, 1 elsewhere). ``store``: the workspace's
+    maps."""
     from .normals import pixel_rays
 
     ref = store.grey(i)
@@ -92,18 +96,20 @@ def refine_view(store, i: int, sources: list[int], depth: np.ndarray, fixed: np.
     ref_var = _box(ref * ref, conf.window) - ref_mean * ref_mean
     todo = (depth > 0) & ~fixed & (ref_var > conf.min_variance)
     if not todo.any() or not sources:
-        return depth.astype(np.float32), 0
+        return depth.astype(np.float32), 0, np.ones(depth.shape, np.float32)
     d = depth.astype(np.float64)
     shape = depth.shape
     rays = pixel_rays(store.scene.views[i].scaled_K(shape[1], shape[0]), *shape)
-    rays = {j: turned_rays(store, i, j, rays) for j in sources[:conf.sources]}  # once, for every depth
-    photo = (rays, ref, ref_mean, ref_var, conf)
+    turned = {j: turned_rays(store, i, j, rays) for j in sources[:conf.sources]}  # once, for every depth
+    photo = (turned, ref, ref_mean, ref_var, conf)
     for _ in range(rounds(conf, depth.size)):
         if conf.propagate:
-            d, _ = propagate(store, i, sources, d, todo, *photo)
+            d = propagate(store, i, sources, d, todo, *photo)
         d = search(store, i, sources, d, todo, *photo)
     changed = todo & (np.abs(d - depth) > 1e-6 * depth)
-    return d.astype(np.float32), int(changed.sum())
+    cost = _cost(store, i, sources, d, *photo)
+    photometric = np.where(todo, np.clip(1 - 0.5 * cost, 0, 1), 1).astype(np.float32)
+    return d.astype(np.float32), int(changed.sum()), photometric
 
 
 def rounds(conf: RefineConfig, pixels: int) -> int:
@@ -116,7 +122,7 @@ def rounds(conf: RefineConfig, pixels: int) -> int:
     """
     if conf.budget <= 0:
         return conf.rounds
-    return max(1, min(conf.rounds, int(conf.budget * 1e6 // pixels)))
+    return min(conf.rounds, max(1, int(conf.budget * 1e6 // pixels)))
 
 
 def search(store, i: int, sources: list[int], d: np.ndarray, todo: np.ndarray, rays, ref, ref_mean,

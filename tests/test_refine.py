@@ -18,7 +18,7 @@ def test_refinement_finds_the_textured_plane_and_leaves_the_rest():
     fixed = np.zeros((h, w), bool)
     fixed[:, :10] = True
     conf = RefineConfig(steps=8, propagate=(), rounds=1)  # the search alone, ±2 %
-    out, n = refine_view(store, 0, [1], start, fixed, conf)
+    out, n, _ = refine_view(store, 0, [1], start, fixed, conf)
     inner = np.zeros((h, w), bool)
     inner[8:-8, 20:-20] = True  # seen by the source, away from the patch borders
     err = np.abs(out / 5.0 - 1)
@@ -32,8 +32,8 @@ def test_flat_photo_keeps_its_depth():
     store, truth = _pair(at_infinity=False)
     store._imgs = [np.full_like(store._imgs[0], 128), np.full_like(store._imgs[1], 128)]
     start = np.full(truth.shape, 5.1, np.float32)
-    out, n = refine_view(store, 0, [1], start, np.zeros(truth.shape, bool), RefineConfig())
-    assert n == 0 and np.array_equal(out, start)
+    out, n, photometric = refine_view(store, 0, [1], start, np.zeros(truth.shape, bool), RefineConfig())
+    assert n == 0 and np.array_equal(out, start) and (photometric == 1).all()
 
 
 def test_propagation_mends_a_block_beyond_the_search_range():
@@ -44,10 +44,24 @@ def test_propagation_mends_a_block_beyond_the_search_range():
     block[24:36, 34:46] = True
     fixed = np.zeros(truth.shape, bool)
     conf = RefineConfig(steps=2, rounds=2, propagate=())
-    without, _ = refine_view(store, 0, [1], start, fixed, conf)
-    mended, n = refine_view(store, 0, [1], start, fixed, dataclasses.replace(conf, propagate=(4, 12)))
+    without, _, _ = refine_view(store, 0, [1], start, fixed, conf)
+    mended, n, _ = refine_view(store, 0, [1], start, fixed, dataclasses.replace(conf, propagate=(4, 12)))
     err = lambda d: np.abs(d[block] / 5.0 - 1)  # noqa: E731
     # measured: without propagation the block stays near 8 % (median ≥ 0.07), with it 0.0 %
     assert np.median(err(without)) > 0.06
     assert np.median(err(mended)) < 0.002 and (err(mended) < 0.005).mean() > 0.95 and n >= block.sum()
 
+
+
+def test_photometric_confidence_falls_with_the_depth_error():
+    store, truth = _pair(at_infinity=False, baseline=1.5, period=2.5)
+    inner = np.zeros(truth.shape, bool)
+    inner[8:-8, 20:-20] = True
+    medians = []
+    for factor in (1.0, 1.05, 1.2):  # rounds=0: the confidence of the given depth, unrefined
+        _, n, photometric = refine_view(store, 0, [1], truth * factor, np.zeros(truth.shape, bool),
+                                        RefineConfig(rounds=0))
+        assert n == 0
+        medians.append(np.median(photometric[inner]))
+    # measured: 1.000, 0.974, 0.570
+    assert medians[0] > 0.99 and medians[0] > medians[1] > medians[2] and medians[2] < 0.7
