@@ -479,8 +479,9 @@ class FusionConfig:
     12 views) and three real scenes; on the refined maps (seed 951, 12 views 480×360) it left
     facade_weak 0.002 below N2 = 3 (F@2 0.2842 / 0.2863); 0.33 gives ≥ the best fixed N2 on all 8
     presets (facade_weak 0.2875, facade 0.7705 against 0.7682, hard 0.2537 = N2 = 2) and Sceaux's
-    lower-third coverage 0.519 → 0.520; 0.35 cost hard 0.001 and Sceaux 0.03 (0.519 → 0.487) —
-    pipelines/fusion_study.py."""
+    lower-third coverage 0.519 → 0.520; 0.35 cost hard 0.001 and Sceaux 0.03 (0.519 → 0.487).
+    Held out for this choice, seed 973: ≥ the best fixed N2 on 7 presets, but facade_weak 0.2673
+    against N2 = 4's 0.2770 (0.3: 0.2665) — pipelines/fusion_study.py."""
     adaptive_min: int = 2
     """Fewest agreeing sources the adaptive rules accept."""
     adaptive_max: int = 4
