@@ -357,12 +357,14 @@ class RefineConfig:
     (left, right, up, down) and keeps the best that lowers its cost (empty: none)."""
     rounds: int = 6
     """Propagation and search, this many times."""
-    confidence: bool = True
+    confidence: bool = False
     """The confidence of a textured pixel becomes the network's × (1 − its final cost / 2). Held
     out, seed 973: AUC of confidence against |error| < 1 % 0.678 → 0.782 over the 8 presets (0.743
     before the planes pass; only hard fell, 0.709 → 0.654), depths within 1 % among those above
     fusion's threshold 0.579 → 0.601, F@2 unchanged (0.4648 / 0.4647); templeSR and dinoSR clouds
-    within 1 % of their points and 0.0002 of their inside share."""
+    within 1 % of their points and 0.0002 of their inside share. Off by default: on Sceaux (fresh
+    default run) it cut the lower third's coverage 0.522 → 0.498 — the grazing gravel and lawn
+    match at a low NCC and fall under fusion's threshold."""
     budget: float = 2.0
     """Megapixel-rounds per view: a map of P megapixels gets min(rounds, ⌊budget / P⌋) rounds, at
     least one (0: always ``rounds``)."""
