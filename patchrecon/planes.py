@@ -279,7 +279,7 @@ def complete_view(store, i: int, sources: list[int], fusion: FusionConfig, conf:
         from .refine import refine_view
 
         out, refined, photometric = refine_view(store, i, sources, out, sky, refine)
-        if refine.confidence:
+        if photometric is not None:
             confidence = confidence * photometric
     return out.astype(np.float32), confidence, {"filled": int((filled & ~sky).sum()), "sky": int(sky.sum()),
                                                  "refined": refined, "pixels": int(depth.size)}

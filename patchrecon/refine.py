@@ -84,11 +84,11 @@ def propagate(store, i: int, sources: list[int], d: np.ndarray, todo: np.ndarray
 
 
 def refine_view(store, i: int, sources: list[int], depth: np.ndarray, fixed: np.ndarray,
-                conf: RefineConfig) -> tuple[np.ndarray, int, np.ndarray]:
+                conf: RefineConfig) -> tuple[np.ndarray, int, np.ndarray | None]:
     """``depth`` (H, W) of view ``i`` refined where the photos allow (``fixed`` (H, W) bool: pixels
     left alone) → (depth (H, W) float32, refined pixels, photometric confidence (H, W) float32: 1 −
-    cost / 2 at the final depth on the textured pixels, 1 elsewhere). ``store``: the workspace's
-    maps."""
+    cost / 2 at the final depth on the textured pixels, 1 elsewhere; None unless
+    ``conf.confidence``). ``store``: the workspace's maps."""
     from .normals import pixel_rays
 
     ref = store.grey(i)
@@ -96,7 +96,7 @@ def refine_view(store, i: int, sources: list[int], depth: np.ndarray, fixed: np.
     ref_var = _box(ref * ref, conf.window) - ref_mean * ref_mean
     todo = (depth > 0) & ~fixed & (ref_var > conf.min_variance)
     if not todo.any() or not sources:
-        return depth.astype(np.float32), 0, np.ones(depth.shape, np.float32)
+        return depth.astype(np.float32), 0, np.ones(depth.shape, np.float32) if conf.confidence else None
     d = depth.astype(np.float64)
     shape = depth.shape
     rays = pixel_rays(store.scene.views[i].scaled_K(shape[1], shape[0]), *shape)
@@ -107,7 +107,9 @@ def refine_view(store, i: int, sources: list[int], depth: np.ndarray, fixed: np.
             d = propagate(store, i, sources, d, todo, *photo)
         d = search(store, i, sources, d, todo, *photo)
     changed = todo & (np.abs(d - depth) > 1e-6 * depth)
-    cost = _cost(store, i, sources, d, *photo)
+    if not conf.confidence:
+        return d.astype(np.float32), int(changed.sum()), None
+    cost = _cost(store, i, sources, d, *photo)  # one more evaluation, at the final depth
     photometric = np.where(todo, np.clip(1 - 0.5 * cost, 0, 1), 1).astype(np.float32)
     return d.astype(np.float32), int(changed.sum()), photometric
 

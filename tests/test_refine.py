@@ -18,7 +18,8 @@ def test_refinement_finds_the_textured_plane_and_leaves_the_rest():
     fixed = np.zeros((h, w), bool)
     fixed[:, :10] = True
     conf = RefineConfig(steps=8, propagate=(), rounds=1)  # the search alone, ±2 %
-    out, n, _ = refine_view(store, 0, [1], start, fixed, conf)
+    out, n, photometric = refine_view(store, 0, [1], start, fixed, conf)
+    assert photometric is None  # not asked for: no extra evaluation
     inner = np.zeros((h, w), bool)
     inner[8:-8, 20:-20] = True  # seen by the source, away from the patch borders
     err = np.abs(out / 5.0 - 1)
@@ -32,7 +33,8 @@ def test_flat_photo_keeps_its_depth():
     store, truth = _pair(at_infinity=False)
     store._imgs = [np.full_like(store._imgs[0], 128), np.full_like(store._imgs[1], 128)]
     start = np.full(truth.shape, 5.1, np.float32)
-    out, n, photometric = refine_view(store, 0, [1], start, np.zeros(truth.shape, bool), RefineConfig())
+    conf = RefineConfig(confidence=True)
+    out, n, photometric = refine_view(store, 0, [1], start, np.zeros(truth.shape, bool), conf)
     assert n == 0 and np.array_equal(out, start) and (photometric == 1).all()
 
 
@@ -60,7 +62,7 @@ def test_photometric_confidence_falls_with_the_depth_error():
     medians = []
     for factor in (1.0, 1.05, 1.2):  # rounds=0: the confidence of the given depth, unrefined
         _, n, photometric = refine_view(store, 0, [1], truth * factor, np.zeros(truth.shape, bool),
-                                        RefineConfig(rounds=0))
+                                        RefineConfig(rounds=0, confidence=True))
         assert n == 0
         medians.append(np.median(photometric[inner]))
     # measured: 1.000, 0.974, 0.570
