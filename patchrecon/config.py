@@ -285,6 +285,10 @@ class SelfSupConfig:
     ``max_depth_error`` for the labels; 0: fusion's own)."""
     pseudo_sfm: bool = True
     """Also use the SfM track points of ``sparse/`` as pseudo-labels (in the views of their track)."""
+    pseudo_complete: bool = False
+    """Label from the depth stage's finished maps: the labelling network's maps go through the planes
+    pass and the photometric refinement (``depth.planes``, ``depth.refine``) before fusion's verdict,
+    so the student learns the completed, refined depths rather than its teacher's raw ones."""
     auto_size: bool = True
     """In `run` (not the `selfsupervise` command): size the adaptation to the scene
     (``selfsup_sizing``: crop from the image size, steps from the view count, time ≤ ``budget_share``

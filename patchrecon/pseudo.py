@@ -5,7 +5,9 @@ One labelling pass (``make_labels``) on a workspace:
 1. depth of every view with the given network (``depth.view_inputs`` / ``depth.predict``, N1 views,
    longest side ``selfsup.max_image_size``: the size adaptation crops from), in fp32 (labels are
    targets at 0.3 %: bf16 depth labelled 0.12–0.14 instead of 0.20–0.28 of the pixels, less
-   precisely), out-of-range depths dropped, written to ``pseudo/depth/``;
+   precisely), out-of-range depths dropped, written to ``pseudo/depth/``; with
+   ``selfsup.pseudo_complete`` those maps then go through the depth stage's planes pass and
+   refinement (``complete_maps``);
 2. fusion's verdict on those maps (``fusion.validated_depth``, N2 = ``selfsup.pseudo_min_views``,
    relative depth error ``selfsup.pseudo_max_depth_error``, the other thresholds from ``fusion``):
    a kept pixel is a label with its fused depth, weight ``min(1, (views − 1) / FULL_SUPPORT)``
@@ -85,7 +87,28 @@ def depth_pass(conf: PipelineConfig, ws: Workspace, scene: Scene, model: torch.n
         write_pfm(maps.depth_path(view.stem), d)
         write_pfm(maps.conf_path(view.stem), c)
         done.append(i)
+    if conf.selfsup.pseudo_complete and done:
+        complete_maps(conf, maps, scene, done)
     return done
+
+
+def complete_maps(conf: PipelineConfig, maps: Workspace, scene: Scene, done: list[int]) -> None:
+    """The depth stage's last pass on the labelling maps (``selfsup.pseudo_complete``): planes, sky
+    and refinement (``depth.planes``, ``depth.refine``) of every view in ``done``, all computed from
+    the network's maps before any is rewritten (each view's pass reads its sources' maps)."""
+    from .fusion import MapStore
+    from .planes import complete_view
+
+    fconf = conf.fusion
+    store = MapStore(maps, scene, capacity=fconf.num_sources + 2)
+    have, out = set(done), {}
+    for i in done:
+        sources = [s for s in scene.views[i].sources[:fconf.num_sources] if s in have and s != i]
+        if sources:
+            out[i] = complete_view(store, i, sources, fconf, conf.depth.planes, conf.depth.refine)[:2]
+    for i, (d, c) in out.items():
+        write_pfm(maps.depth_path(scene.views[i].stem), d)
+        write_pfm(maps.conf_path(scene.views[i].stem), c)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -204,6 +227,17 @@ def existing_labels(ws: Workspace, scene: Scene, key: dict) -> dict[int, Path] |
         return None
     files = {i: label_path(ws, scene.views[i].stem) for i in info["views"]}
     return files if all(p.exists() for p in files.values()) else None
+
+
+def label_settings(conf: PipelineConfig) -> list:
+    """The settings a finished labelling pass must match to be reused (part of its ``key``)."""
+    sc = conf.selfsup
+    out = [sc.max_image_size, sc.pseudo_min_views, sc.pseudo_max_depth_error, sc.pseudo_sfm,
+           conf.depth.num_views]
+    if sc.pseudo_complete:  # completed labels also depend on the passes' settings
+        out.append(json.dumps([dataclasses.asdict(conf.depth.planes), dataclasses.asdict(conf.depth.refine)],
+                              sort_keys=True))
+    return out
 
 
 def make_labels(conf: PipelineConfig, ws: Workspace, model: torch.nn.Module, device: torch.device,

@@ -305,12 +305,9 @@ class _Adaptation:
         """Round ``r``'s pseudo-labels as the dataset wants them (None without self-training)."""
         if self.conf.selfsup.pseudo_rounds <= 0:
             return None, {}
-        from .pseudo import make_labels
+        from .pseudo import label_settings, make_labels
 
-        sc = self.conf.selfsup
-        key = {"round": r, "start_weights": self.source, "step": start,
-               "settings": [sc.max_image_size, sc.pseudo_min_views, sc.pseudo_max_depth_error, sc.pseudo_sfm,
-                            self.conf.depth.num_views]}
+        key = {"round": r, "start_weights": self.source, "step": start, "settings": label_settings(self.conf)}
         files, summary = make_labels(self.conf, self.ws, self.t.model, self.t.device, key)
         return {(0, i): p for i, p in files.items()}, {"round": r, **summary}
 

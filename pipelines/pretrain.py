@@ -139,7 +139,7 @@ def label_scenes(conf: PipelineConfig, data: list[Path], teacher: str) -> dict:
     Returns the per-scene label summaries."""
     import dataclasses
 
-    from patchrecon.pseudo import make_labels
+    from patchrecon.pseudo import label_settings, make_labels
     from patchrecon.runtime import load_weights, setup_device
     from patchrecon.workspace import Workspace
 
@@ -148,10 +148,7 @@ def label_scenes(conf: PipelineConfig, data: list[Path], teacher: str) -> dict:
     model = w.model.to(device).eval()
     lconf = dataclasses.replace(conf, selfsup=dataclasses.replace(conf.selfsup,
                                                                   max_image_size=conf.train.max_image_size))
-    sc = lconf.selfsup
-    key = {"round": 1, "start_weights": w.source, "step": 0,
-           "settings": [sc.max_image_size, sc.pseudo_min_views, sc.pseudo_max_depth_error, sc.pseudo_sfm,
-                        lconf.depth.num_views]}
+    key = {"round": 1, "start_weights": w.source, "step": 0, "settings": label_settings(lconf)}
     out = {}
     for ws in data:
         _, summary = make_labels(lconf, Workspace(ws), model, device, key)

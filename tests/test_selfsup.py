@@ -165,6 +165,38 @@ def test_pseudo_labels_lie_within_1pc_of_gt(synthetic: Path, tmp_path: Path, eag
     assert again == files  # a finished pass is reused (no network needed)
 
 
+def _fused_hits(files: dict, synthetic: Path, scene: Scene) -> np.ndarray:
+    hits = []
+    for i, path in files.items():
+        z = np.load(path)
+        gt = read_pfm(synthetic / "gt_depth" / f"{scene.views[i].stem}.pfm")
+        m = (z["kind"] == pseudo.FUSED) & (gt > 0)
+        hits.append(np.abs(z["depth"][m] - gt[m]) / gt[m] < 0.01)
+    return np.concatenate(hits)
+
+
+def test_completed_labels_are_righter_than_the_network_s(synthetic: Path, tmp_path: Path, eager: None) -> None:
+    from patchrecon.runtime import load_weights
+
+    hits = {}
+    for complete in (False, True):
+        ws = tmp_path / f"ws{int(complete)}"
+        shutil.copytree(synthetic / "images", ws / "images")
+        shutil.copy(synthetic / "scene.json", ws / "scene.json")
+        conf = _label_conf()
+        conf.selfsup.pseudo_complete, conf.selfsup.pseudo_sfm = complete, False
+        w = load_weights("default", conf.model)
+        files, _ = pseudo.make_labels(conf, Workspace(ws), w.model, torch.device("cpu"),
+                                      {"round": 1, "settings": pseudo.label_settings(conf)})
+        hits[complete] = _fused_hits(files, synthetic, Scene.from_json(ws / "scene.json"))
+    plain, done = hits[False], hits[True]
+    # measured: 0.922 of 24.9k labels within 1 % from the network's maps, 0.989 of 20.2k after the
+    # planes pass and the refinement (training scenes 320×240: rich 0.958 → 0.991 on as many labels)
+    assert done.mean() >= plain.mean() + 0.03, (plain.mean(), done.mean())
+    assert len(done) >= 0.7 * len(plain), (len(plain), len(done))
+    assert pseudo.label_settings(conf) != pseudo.label_settings(_label_conf())  # no reuse across modes
+
+
 # -- selfsupervise does real work -----------------------------------------------------------------
 
 
