@@ -155,6 +155,28 @@ def table(results: dict[str, dict]) -> str:
     return "\n".join(lines)
 
 
+GAIN_KEYS = ("within1", "weak_within1", "f2")
+
+
+def gains(results: dict[str, dict], base: str) -> str:
+    """Markdown: per weights, the mean over scenes of its paired difference to ``base`` ± the standard
+    error of that mean (scene-to-scene spread / √n) and the scenes it wins, per key in GAIN_KEYS."""
+    lines = ["| weights | vs | " + " | ".join(f"Δ {k} (± s.e.; wins)" for k in GAIN_KEYS) + " |",
+             "|---" * (len(GAIN_KEYS) + 2) + "|"]
+    for name, per_scene in results.items():
+        if name == base:
+            continue
+        cells = []
+        for k in GAIN_KEYS:
+            pairs = [(r.get(k), results[base].get(s, {}).get(k)) for s, r in per_scene.items()]
+            d = np.array([a - b for a, b in pairs if a is not None and b is not None
+                          and np.isfinite(a) and np.isfinite(b)])
+            se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
+            cells.append(f"{d.mean():+.4f} ± {se:.4f}; {int((d > 0).sum())}/{len(d)}" if len(d) else "–")
+        lines.append(f"| {name} | {base} | " + " | ".join(cells) + " |")
+    return "\n".join(lines)
+
+
 def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     p.add_argument("--out", type=Path, required=True)
@@ -188,7 +210,10 @@ def main(argv: list[str] | None = None) -> int:
         path.write_text(json.dumps(results, indent=1))
     names = [i.partition("=")[0] for i in args.weights]
     asked = {ws.name for _, ws in scenes}
-    md = table({n: {k: r for k, r in results[n].items() if k in asked} for n in names})
+    asked_results = {n: {k: r for k, r in results[n].items() if k in asked} for n in names}
+    md = table(asked_results)
+    if len(names) > 1:
+        md += "\n\nPaired differences over the scenes:\n\n" + gains(asked_results, names[0])
     (args.out / "depth.md").write_text(md + "\n")
     print(md)
     return 0

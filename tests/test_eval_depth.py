@@ -1,0 +1,32 @@
+"""pipelines/eval_depth.py: the paired gains of one checkpoint over another, with their standard error."""
+
+import importlib.util
+from pathlib import Path
+
+import pytest
+
+REPO = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("eval_depth", REPO / "pipelines" / "eval_depth.py")
+eval_depth = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(eval_depth)
+
+
+def test_gains_are_paired_means_with_their_standard_error_and_wins() -> None:
+    base = {"s1": {"within1": 0.50, "weak_within1": None, "f2": 0.30},
+            "s2": {"within1": 0.60, "weak_within1": 0.20, "f2": 0.40},
+            "s3": {"within1": 0.40, "weak_within1": 0.10, "f2": 0.20}}
+    new = {"s1": {"within1": 0.52, "weak_within1": None, "f2": 0.31},
+           "s2": {"within1": 0.64, "weak_within1": 0.25, "f2": 0.38},
+           "s3": {"within1": 0.43, "weak_within1": float("nan"), "f2": 0.20},
+           "other": {"within1": 0.9, "weak_within1": 0.9, "f2": 0.9}}  # no base scene: not paired
+    md = eval_depth.gains({"old": base, "new": new}, "old")
+    row = next(line for line in md.splitlines() if line.startswith("| new |"))
+    cells = [c.strip() for c in row.strip("|").split("|")]
+    # within1: differences 0.02, 0.04, 0.03 → mean 0.03, s.d. 0.01, s.e. 0.01 / √3 = 0.0058
+    assert cells[2] == "+0.0300 ± 0.0058; 3/3"
+    assert cells[3] == "+0.0500 ± nan; 1/1"  # the one scene where both have weak pixels
+    mean = (0.01 - 0.02 + 0.0) / 3
+    assert cells[4].startswith(f"{mean:+.4f} ± ") and cells[4].endswith("; 1/3")
+    se = float(cells[4].split("± ")[1].split(";")[0])
+    assert se == pytest.approx(0.0153 / 3 ** 0.5, abs=1e-4)  # s.d. 0.0153
+    assert not any(line.startswith("| old |") for line in md.splitlines())  # not compared with itself
