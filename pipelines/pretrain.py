@@ -173,11 +173,55 @@ def export(run: Path, target: Path = DEFAULT_OUT) -> Path:
 
 
 def provenance(run: Path, ckpt: dict) -> dict:
-    """Where the weights came from: recipe, data, steps, wall time, machine, last loss terms."""
+    """Where the weights came from: recipe, data, steps, wall time, machine, last loss terms, and for
+    a run started from other weights (``train.init_weights``) theirs as ``parent`` (the lineage,
+    recorded in OUT/pretrain.json when the run starts)."""
     info = json.loads((run / "pretrain.json").read_text()) if (run / "pretrain.json").exists() else {}
+    info.pop("config", None)  # the full config is in the checkpoint itself
     info.update({"step": int(ckpt.get("step", 0)), "elapsed_s": float(ckpt.get("elapsed_s", 0.0)),
                  "last_terms": last_terms(run / "train_log.csv")})
+    init = init_of(info)
+    if "parent" not in info and init and Path(init).exists():  # a run recorded before its start's lineage
+        info["parent"] = provenance_of(Path(init))
     return info
+
+
+def init_of(prov: dict) -> str:
+    """The start weights of a run (``train.init_weights`` among its overrides), '' from random init."""
+    key = "train.init_weights="
+    return next((s[len(key):] for s in prov.get("train_set", []) if s.startswith(key)), "")
+
+
+def provenance_of(weights: Path) -> dict:
+    """The provenance of a checkpoint: an exported one carries it; a run's own (``RUN/checkpoints/*.pt``)
+    is rebuilt from its run folder."""
+    import torch
+
+    ckpt = torch.load(weights, map_location="cpu", weights_only=False)
+    if "provenance" in ckpt:
+        return ckpt["provenance"]
+    return provenance(weights.parent.parent, ckpt)
+
+
+def lineage(prov: dict) -> list[dict]:
+    """The generations of a checkpoint, first trained first."""
+    out = []
+    while prov:
+        out.append(prov)
+        prov = prov.get("parent") or {}
+    return out[::-1]
+
+
+def lineage_table(prov: dict) -> str:
+    """Markdown: one row per generation (command, steps, wall time, teacher, real-scene weight)."""
+    rows = ["| generation | command | steps | wall time | teacher | real scenes × |",
+            "|---|---|---|---|---|---|"]
+    for n, g in enumerate(lineage(prov), 1):
+        teacher = Path(g["teacher"]).name if g.get("teacher") else "–"
+        minutes = g.get("elapsed_s", 0) / 60
+        rows.append(f"| {n} | `{g.get('command', '?')}` | {g.get('step')} | {minutes:.1f} min | {teacher} | "
+                    f"{g.get('real_repeat', 1)} |")
+    return "\n".join(rows)
 
 
 def last_terms(log: Path, window: int = 50) -> dict:
@@ -207,14 +251,14 @@ DTU (which would stop learning within the budget)."""
 
 def recipe_note(prov: dict) -> str:
     """Why the recipe looks as it does: the base recipe's reasons, or the fine-tuning run's start."""
-    sets = prov.get("train_set", [])
-    init = next((s.split("=", 1)[1] for s in sets if s.startswith("train.init_weights=")), "")
+    init = init_of(prov)
     if not init:
         return BASE_NOTE
     teacher = prov.get("teacher") or "none"
-    return (f"Fine-tuned from `{Path(init).name}` (the lineage below), pseudo-labels of teacher "
-            f"`{Path(teacher).name}` on every training scene (`--teacher`); the overrides of the base "
-            f"recipe apply (reasons below).\n\n{BASE_NOTE}")
+    total = sum(g.get("elapsed_s", 0) for g in lineage(prov)) / 60
+    return (f"Fine-tuned from `{Path(init).name}`, pseudo-labels of teacher `{Path(teacher).name}` on every "
+            f"training scene (`--teacher`); the overrides of the base recipe apply (reasons below). "
+            f"Lineage ({total:.0f} min of training in all):\n\n{lineage_table(prov)}\n\n{BASE_NOTE}")
 
 
 def write_card(weights: Path, eval_md: Path | None = None) -> Path:
@@ -272,6 +316,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--real-max-size", type=int, default=400, help="longest side of the real scenes")
     p.add_argument("--no-real", action="store_true", help="synthetic scenes only")
+    p.add_argument("--real-repeat", type=int, default=1, help="list each real scene this many times "
+                   "(its views are that many samples of an epoch: real photos weighted up)")
     p.add_argument("--export-only", action="store_true")
     p.add_argument("--no-export", action="store_true")
     p.add_argument("--card", type=Path, default=None, help="write MODEL_CARD.md with this eval.md")
@@ -295,7 +341,7 @@ def main(argv: list[str] | None = None) -> int:
         root = args.data or args.out / "data"
         data = synthetic_scenes(root, args.views, args.width, args.height, args.textures)
         if not args.no_real:
-            data += real_scenes(root, args.real_max_size)
+            data += real_scenes(root, args.real_max_size) * max(args.real_repeat, 1)
         extra = (FINETUNE if args.finetune else []) + list(args.sets)
         if args.init:
             extra.append(f"train.init_weights={resolve_weights(args.init)}")
@@ -305,9 +351,12 @@ def main(argv: list[str] | None = None) -> int:
         labels = label_scenes(conf, data, resolve_weights(args.teacher)) if args.teacher else {}
         args.out.mkdir(parents=True, exist_ok=True)
         record = {"command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
-                  "data": [p.name for p in data], "machine": machine(args.device),
+                  "data": list(dict.fromkeys(p.name for p in data)), "real_repeat": args.real_repeat,
+                  "machine": machine(args.device),
                   "train_set": TRAIN_SET + extra, "data_seconds": round(time.time() - t0, 1),
                   "teacher": args.teacher, "labels": labels, "config": to_dict(conf)}
+        if args.init:  # the start's lineage, as it is now (an export may replace the file later)
+            record["parent"] = provenance_of(Path(resolve_weights(args.init)))
         (args.out / "pretrain.json").write_text(json.dumps(record, indent=2))
         train(conf, data, args.out, resume=True)
     if not args.no_export:

@@ -1,0 +1,40 @@
+"""pipelines/pretrain.py: a fine-tuned checkpoint's provenance carries its lineage into the model card."""
+
+import importlib.util
+import json
+from pathlib import Path
+
+import torch
+
+REPO = Path(__file__).resolve().parents[1]
+_spec = importlib.util.spec_from_file_location("pretrain", REPO / "pipelines" / "pretrain.py")
+pretrain = importlib.util.module_from_spec(_spec)
+_spec.loader.exec_module(pretrain)
+
+
+def _run(root: Path, name: str, step: int, minutes: float, sets: list[str], **extra) -> Path:
+    run = root / name
+    (run / "checkpoints").mkdir(parents=True)
+    record = {"command": f"pretrain.py --out {name}", "train_set": sets, "data": ["ws_rich_11"], **extra}
+    (run / "pretrain.json").write_text(json.dumps(record))
+    torch.save({"step": step, "elapsed_s": minutes * 60, "model": {}}, run / "checkpoints" / "last.pt")
+    return run / "checkpoints" / "last.pt"
+
+
+def test_a_fine_tuned_run_names_every_generation(tmp_path: Path) -> None:
+    base = _run(tmp_path, "base", 2790, 72.0, ["train.height=128"])
+    r1 = _run(tmp_path, "r1", 200, 10.0, ["train.height=128", f"train.init_weights={base}"],
+              teacher=str(base), real_repeat=3)
+    r2 = _run(tmp_path, "r2", 200, 11.0, ["train.height=128", f"train.init_weights={r1}"], teacher=str(r1))
+    prov = pretrain.provenance_of(r2)
+    assert [g["step"] for g in pretrain.lineage(prov)] == [2790, 200, 200]
+    table = pretrain.lineage_table(prov)
+    rows = [line for line in table.splitlines() if line.startswith("| ") and line[2].isdigit()]
+    assert len(rows) == 3 and "72.0 min" in rows[0] and "| 3 |" in rows[1] and "| last.pt | 1 |" in rows[2]
+    note = pretrain.recipe_note(prov)
+    assert "93 min of training in all" in note and note.count("`pretrain.py --out") == 3
+    # an exported checkpoint carries its provenance: it is read, not rebuilt from a run folder
+    exported = tmp_path / "exported.pt"
+    torch.save({"step": 1, "model": {}, "provenance": {"command": "x", "step": 7}}, exported)
+    assert pretrain.provenance_of(exported) == {"command": "x", "step": 7}
+    assert pretrain.recipe_note({"train_set": []}) == pretrain.BASE_NOTE  # random init: the base recipe
