@@ -47,9 +47,23 @@ scenes, whose photos are in the training set, the share of SfM observations the 
 within 1 % fell: templeSR 0.768 → 0.755 → 0.737, dinoSR 0.744 → 0.633 (round 2), and already 0.688
 with the same objective and no new term — so the default checkpoint stays the base one. Not the rate
 alone: at lr 5e-5 with the photo-textured presets added (one round, 200 steps) dinoSR still fell to
-0.656 (templeSR 0.764; synthetic 931 within 1 % 0.479, F@2 0.292). Next: real photos weighted up
-(real scenes through SfM, more of them), depth at the real scenes' size in training, and the real
-scenes' SfM agreement (pipelines/eval_sparse.py) in the selection."""
+0.656 (templeSR 0.764; synthetic 931 within 1 % 0.479, F@2 0.292).
+
+Later (stop 20), with the refinement on in the depth stage and labels from the finished maps
+(``selfsup.pseudo_complete``: rich labels within 1 % 0.958 → 0.991), 200 steps from the default,
+judged after the whole depth stage — held-out synthetic seed 931 (within 1 % / weak / F@2), SfM
+agreement on templeSR / dinoSR, Sceaux (never trained on) lower-third coverage and held-out photo
+100_7103 (coverage / PSNR):
+default 0.566 / 0.294 / 0.454, 0.937 / 0.898, 0.522, 0.349 / 22.08 dB;
+completed labels 0.586 / 0.339 / 0.467 (better on all 8 presets), 0.925 / 0.888;
+refinement-only labels (planes off) 0.579 / 0.316 / 0.472, 0.925 / 0.883;
+real scenes ×3 (``--real-repeat 3``) 0.571 / 0.326 / 0.487 (worse on 6 of 8 presets' within 1 %, the
+gain is the weak preset's), 0.931 / 0.912, 0.455, 0.352 / 22.70 dB;
+its round 2 0.575 / 0.321 / 0.482, 0.924 / 0.905;
+real scenes only 0.499 / 0.161 / 0.425, 0.901 / 0.916.
+None wins everywhere (synthetic gains cost the real scenes, real weight costs the synthetic presets
+and Sceaux's ground), so the default stays. Next: depth at the real scenes' size in training (Sceaux
+runs at 2000 px, training sees 320 px), and more real photo sets."""
 REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
 
@@ -73,15 +87,15 @@ TRAIN_SET = [
 ]
 
 
-def synthetic_scenes(root: Path, views: int, width: int, height: int, textures: Path | None = None
-                     ) -> list[Path]:
+def synthetic_scenes(root: Path, views: int, width: int, height: int, textures: Path | None = None,
+                     presets: tuple[str, ...] = TRAIN_PRESETS) -> list[Path]:
     """Generate (once) one scene per (preset, seed) into root/syn_<preset>_<seed>, then make it a
     workspace like a user's (root/ws_<preset>_<seed>: its GT cameras + sparse points → views), so
     training sees depth ranges from sparse points, not the generator's exact GT depth ranges.
     With ``textures`` (a folder of photos) the photo-textured presets (PHOTO_PRESETS) are added."""
     from patchrecon.synthetic import PHOTO_PRESETS
 
-    presets = TRAIN_PRESETS + (tuple(PHOTO_PRESETS) if textures is not None else ())
+    presets = tuple(presets) + (tuple(PHOTO_PRESETS) if textures is not None else ())
     return [synthetic_workspace(root, preset, seed, views, width, height, textures)[1]
             for preset in presets for seed in TRAIN_SEEDS]
 
@@ -316,6 +330,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--real-max-size", type=int, default=400, help="longest side of the real scenes")
     p.add_argument("--no-real", action="store_true", help="synthetic scenes only")
+    p.add_argument("--presets", nargs="*", default=list(TRAIN_PRESETS), help="synthetic presets to train on "
+                   "(none: the real scenes only)")
     p.add_argument("--real-repeat", type=int, default=1, help="list each real scene this many times "
                    "(its views are that many samples of an epoch: real photos weighted up)")
     p.add_argument("--export-only", action="store_true")
@@ -339,7 +355,7 @@ def main(argv: list[str] | None = None) -> int:
 
         t0 = time.time()
         root = args.data or args.out / "data"
-        data = synthetic_scenes(root, args.views, args.width, args.height, args.textures)
+        data = synthetic_scenes(root, args.views, args.width, args.height, args.textures, tuple(args.presets))
         if not args.no_real:
             data += real_scenes(root, args.real_max_size) * max(args.real_repeat, 1)
         extra = (FINETUNE if args.finetune else []) + list(args.sets)
