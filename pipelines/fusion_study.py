@@ -31,8 +31,12 @@ from patchrecon.config import replace_path  # noqa: E402
 ALL_PRESETS = ("rich", "weak", "lighting", "specular", "noisy", "facade", "facade_weak", "plane", "hard")
 
 
-def prepare(preset: str, seed: int, views: int, width: int, height: int, out: Path) -> tuple[Path, Path]:
-    """Scene folder and a workspace with depth maps (GT cameras, shipped network, no adaptation)."""
+def prepare(preset: str, seed: int, views: int, width: int, height: int, out: Path,
+            sets: list[str] | None = None) -> tuple[Path, Path]:
+    """Scene folder and a workspace with depth maps (GT cameras, shipped network, no adaptation;
+    ``sets``: ``depth.*`` overrides, e.g. of its last pass, which reruns when they change)."""
+    import yaml
+
     from patchrecon import depth, sfm, synthetic
     from patchrecon import views as views_stage
 
@@ -41,6 +45,9 @@ def prepare(preset: str, seed: int, views: int, width: int, height: int, out: Pa
                                width=width, height=height)
     ws = out / "ws" / name
     conf = config_preset("default")
+    for item in sets or []:
+        k, _, v = item.partition("=")
+        replace_path(conf, k, yaml.safe_load(v))
     if not (ws / "depth").is_dir() or not any((ws / "depth").glob("*.depth.pfm")):
         sfm.main(conf.sfm, scene / "images", ws, cameras=scene / "gt_colmap")
         views_stage.main(conf.views, ws)
@@ -111,12 +118,14 @@ def main(argv: list[str] | None = None) -> int:
     ap.add_argument("--height", type=int, default=360)
     ap.add_argument("--variant", action="append", default=[])
     ap.add_argument("--prepare-only", action="store_true")
+    ap.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
+                    help="depth setting for the maps (e.g. depth.refine.rounds=2); in a copy of OUT")
     args = ap.parse_args(argv)
     variants = [parse_variant(v) for v in (args.variant or ["default:"])]
     records = []
     for preset in args.presets.split(","):
         for seed in map(int, args.seeds.split(",")):
-            scene, ws = prepare(preset, seed, args.views, args.width, args.height, args.out)
+            scene, ws = prepare(preset, seed, args.views, args.width, args.height, args.out, args.sets)
             if args.prepare_only:
                 continue
             print(json.dumps({"scene": ws.name, "depth": depth_metrics(scene, ws)}), flush=True)
