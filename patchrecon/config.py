@@ -237,6 +237,9 @@ class TrainConfig:
     """How MVSNet cam.txt depth lines read: 'auto' (detected), 'mvsnet' (MIN INTERVAL) or 'patchmatchnet'."""
     init_weights: str = ""
     """Start from this checkpoint's weights (fine-tuning, curricula); empty: random init."""
+    freeze: tuple[str, ...] = ()
+    """Parameter-name prefixes kept fixed (e.g. ``features``: fine-tune the cost regularisers only, the
+    photo features stay as trained)."""
     pseudo_labels: bool = False
     """Train on the pseudo-labels found in each training workspace (``WS/pseudo/``, written by a teacher
     network with ``patchrecon.pseudo``; the term is ``loss.w_pseudo``): teacher → student pretraining."""

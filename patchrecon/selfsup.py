@@ -199,7 +199,7 @@ class _GroupBudget(Budget):
 def _group_step(t: Trainer, group: Group, batch: dict) -> dict[str, float]:
     """``Trainer.step`` in a data-parallel group: gradients averaged over the ranks before Adam; a
     loss that is not finite on one rank skips the step on all."""
-    t.model.train()
+    t.train_mode()
     loss, terms = t.loss(batch)
     t.optimizer.zero_grad(set_to_none=True)
     if group.any(not bool(torch.isfinite(loss))):

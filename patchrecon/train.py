@@ -95,6 +95,16 @@ class Trainer:
     """Run the best-source group too (needed by the geometric term)."""
     skipped: int = 0
     """Steps whose loss was not finite (no update made)."""
+    frozen: tuple[str, ...] = ()
+    """Name prefixes of the modules kept fixed (``train.freeze``): no gradients, batch norms in eval
+    mode (their running statistics stay)."""
+
+    def train_mode(self) -> None:
+        """The network in training mode, its frozen modules in eval mode."""
+        self.model.train()
+        for name, module in self.model.named_modules():
+            if name and any(name.startswith(f) for f in self.frozen):
+                module.eval()
 
     def loss(self, batch: dict) -> tuple[torch.Tensor, dict]:
         """(scalar loss, terms) of a batch (B samples; the network sees 2B with the best sources)."""
@@ -111,7 +121,7 @@ class Trainer:
 
     def step(self, batch: dict) -> dict[str, float]:
         """One optimisation step; returns the loss terms as floats."""
-        self.model.train()
+        self.train_mode()
         loss, terms = self.loss(batch)
         self.optimizer.zero_grad(set_to_none=True)
         if torch.isfinite(loss):
@@ -301,12 +311,27 @@ def make_trainer(conf: PipelineConfig, model: nn.Module, lr: float, halve_every_
     model = model.to(device)
     criterion = UnsupervisedLoss(conf.loss, conf.model).to(device)
     conf.notes += [n for n in criterion.notes if n not in conf.notes]
-    optimizer = torch.optim.Adam(model.parameters(), lr=lr)
+    optimizer = torch.optim.Adam(trainable(model, tc.freeze), lr=lr)
     if halve_every_steps > 0:
         scheduler = torch.optim.lr_scheduler.StepLR(optimizer, step_size=halve_every_steps, gamma=0.5)
     else:
         scheduler = torch.optim.lr_scheduler.LambdaLR(optimizer, lambda _: 1.0)
-    return Trainer(model, criterion, optimizer, scheduler, device, tc.bf16, conf.loss.w_geometric > 0)
+    return Trainer(model, criterion, optimizer, scheduler, device, tc.bf16, conf.loss.w_geometric > 0,
+                   frozen=tuple(tc.freeze))
+
+
+def trainable(model: nn.Module, freeze: tuple[str, ...]) -> list[nn.Parameter]:
+    """The parameters the optimiser updates: all but those named with a ``freeze`` prefix (which stop
+    taking gradients)."""
+    out = []
+    for name, p in model.named_parameters():
+        if any(name.startswith(f) for f in freeze):
+            p.requires_grad_(False)
+        else:
+            out.append(p)
+    if not out:
+        raise PatchreconError(f"train.freeze {list(freeze)} leaves no parameter to train")
+    return out
 
 
 def build_trainer(conf: PipelineConfig, steps_per_epoch: int, lr: float, halve_every_steps: int) -> Trainer:

@@ -175,7 +175,8 @@ def _fused_hits(files: dict, synthetic: Path, scene: Scene) -> np.ndarray:
     return np.concatenate(hits)
 
 
-def test_completed_labels_are_righter_than_the_network_s(synthetic: Path, tmp_path: Path, eager: None) -> None:
+def test_completed_labels_are_righter_than_the_network_s(synthetic: Path, tmp_path: Path,
+                                                         eager: None) -> None:
     from patchrecon.runtime import load_weights
 
     hits = {}

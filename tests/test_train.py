@@ -69,6 +69,19 @@ def test_train_three_steps_then_resume_matches_uninterrupted(scene: Path, tmp_pa
     assert all(torch.equal(sa[k], sb[k]) for k in sa)
 
 
+def test_frozen_features_stay_and_the_rest_trains(scene: Path, tmp_path: Path) -> None:
+    start = tr.train(tiny_conf(max_steps=1), [scene], tmp_path / "start")
+    conf = tiny_conf(max_steps=3, init_weights=str(start), freeze=("features",))
+    end = tr.train(conf, [scene], tmp_path / "ft")
+    a, b = (torch.load(p, weights_only=True)["model"] for p in (start, end))
+    feats = [k for k in a if k.startswith("features") and a[k].is_floating_point()]
+    rest = [k for k in a if not k.startswith("features") and a[k].is_floating_point()]
+    assert feats and all(torch.equal(a[k], b[k]) for k in feats)
+    assert max(float((a[k] - b[k]).abs().max()) for k in rest) > 1e-4
+    with pytest.raises(PatchreconError, match="no parameter"):
+        tr.trainable(torch.nn.Linear(2, 2), ("",))
+
+
 def test_lr_halves_every_two_epochs() -> None:
     conf = tiny_conf(lr=1e-3)
     t = tr.build_trainer(conf, steps_per_epoch=2, lr=conf.train.lr, halve_every_steps=2 * 2)
