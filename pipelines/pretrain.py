@@ -60,7 +60,9 @@ refinement-only labels (planes off) 0.579 / 0.316 / 0.472, 0.925 / 0.883;
 real scenes ×3 (``--real-repeat 3``) 0.571 / 0.326 / 0.487 (worse on 6 of 8 presets' within 1 %, the
 gain is the weak preset's), 0.931 / 0.912, 0.455, 0.352 / 22.70 dB;
 its round 2 0.575 / 0.321 / 0.482, 0.924 / 0.905;
-real scenes only 0.499 / 0.161 / 0.425, 0.901 / 0.916.
+real scenes only 0.499 / 0.161 / 0.425, 0.901 / 0.916;
+features frozen (``train.freeze=[features]``, the regularisers alone) 0.562 / 0.277 / 0.450, 0.929 /
+0.897; the same with real scenes ×3: 0.919 / 0.913.
 None wins everywhere (synthetic gains cost the real scenes, real weight costs the synthetic presets
 and Sceaux's ground), so the default stays. Next: depth at the real scenes' size in training (Sceaux
 runs at 2000 px, training sees 320 px), and more real photo sets."""
