@@ -62,7 +62,7 @@ gain is the weak preset's), 0.931 / 0.912, 0.455, 0.352 / 22.70 dB;
 its round 2 0.575 / 0.321 / 0.482, 0.924 / 0.905;
 real scenes only 0.499 / 0.161 / 0.425, 0.901 / 0.916;
 features frozen (``train.freeze=[features]``, the regularisers alone) 0.562 / 0.277 / 0.450, 0.929 /
-0.897; the same with real scenes ×3: 0.919 / 0.913.
+0.897; the same with real scenes ×3 0.574 / 0.319 / 0.461, 0.919 / 0.913.
 None wins everywhere (synthetic gains cost the real scenes, real weight costs the synthetic presets
 and Sceaux's ground), so the default stays. Next: depth at the real scenes' size in training (Sceaux
 runs at 2000 px, training sees 320 px), and more real photo sets."""
