@@ -32,3 +32,23 @@ def pytest_terminal_summary(terminalreporter) -> None:
     fuzz = sys.modules.get("tests.test_fuzz")
     if fuzz is not None and fuzz.RUN:
         terminalreporter.write_line(fuzz.summary())
+
+
+_EXIT = {"status": None}
+
+
+def pytest_sessionfinish(session, exitstatus) -> None:
+    _EXIT["status"] = int(exitstatus)
+
+
+@pytest.hookimpl(trylast=True)
+def pytest_unconfigure(config) -> None:
+    """End the process with pytest's own exit status, skipping the interpreter's teardown: one full
+    run of 5 on this machine (stop 20) crashed there (SIGSEGV after "468 passed", outside any test,
+    not reproduced on subsets), in the native libraries' (torch, oneDNN, Ray) exit paths. The results
+    are all reported by now; a failing test still fails the run."""
+    if _EXIT["status"] is None:
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    os._exit(_EXIT["status"])
