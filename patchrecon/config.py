@@ -485,17 +485,15 @@ class FusionConfig:
     adaptive_share: float = 0.33
     """Visibility rule: share of the sources that see a point (within ``adaptive_seen_angle``) that
     must agree: ≤ 6 → 2, 7–9 → 3, 10+ → 4. 0.3 (10 → 3) was chosen on 9 synthetic presets (seed 11,
-    12 views) and three real scenes; on the refined maps (seed 951, 12 views 480×360) it left
-    facade_weak 0.002 below N2 = 3 (F@2 0.2842 / 0.2863); 0.33 gives ≥ the best fixed N2 on all 8
-    presets (facade_weak 0.2875, facade 0.7705 against 0.7682, hard 0.2537 = N2 = 2) and Sceaux's
-    lower-third coverage 0.519 → 0.520; 0.35 cost hard 0.001 and Sceaux 0.03 (0.519 → 0.487).
-    Held out for this choice, seed 973: ≥ the best fixed N2 on 7 presets, but facade_weak 0.2673
-    against N2 = 4's 0.2770 (0.3: 0.2665) — pipelines/fusion_study.py. The 951 figures were taken
-    with ``depth.refine.confidence`` on; with it off (the default) 951's facade_weak is 0.268 against
-    N2 = 4's 0.285 (facade 0.770 ≥ 0.767, weak 0.376 ≥ 0.376, hard 0.254 = N2 = 2). Tried there
-    without closing it: share 0.4 / 0.5 (0.270 / 0.271), the dynamic rule (0.270; weak 0.347),
-    max_depth_error 0.005 (0.268), seen angle 25° / 60°, no occlusion in the seen count (0.275; with
-    share 0.4 0.277 but hard 0.244), refinement leaving plane-filled pixels alone (0.265)."""
+    12 views) and three real scenes; 0.33 on seed 951 (12 views 480×360) with the photometric
+    confidence on (``depth.refine.confidence``), where it was ≥ the best fixed N2 on all 8 presets;
+    0.35 cost hard 0.001 and Sceaux's lower-third coverage 0.03. Not met at the current defaults
+    (confidence off), fusion_study.py F@2 on seed 951: facade_weak 0.268 against N2 = 4's 0.285
+    (facade 0.770 ≥ 0.767, weak 0.376 ≥ 0.376, hard 0.254 = N2 = 2); held-out seed 973, with the
+    confidence on, already failed there (0.267 against 0.277). Tried on 951 without closing it:
+    share 0.4 / 0.5 (0.270 / 0.271), the dynamic rule (0.270; weak 0.347), max_depth_error 0.005
+    (0.268), seen angle 25° / 60°, no occlusion in the seen count (0.275; with share 0.4 0.277 but
+    hard 0.244)."""
     adaptive_min: int = 2
     """Fewest agreeing sources the adaptive rules accept."""
     adaptive_max: int = 4

@@ -92,6 +92,12 @@ def depth_pass(conf: PipelineConfig, ws: Workspace, scene: Scene, model: torch.n
     return done
 
 
+def labelled_sources(scene: Scene, done: list[int], num: int) -> dict[int, list[int]]:
+    """Each view of ``done`` → its first ``num`` sources that have a labelling map."""
+    have = set(done)
+    return {i: [s for s in scene.views[i].sources[:num] if s in have and s != i] for i in done}
+
+
 def complete_maps(conf: PipelineConfig, maps: Workspace, scene: Scene, done: list[int]) -> None:
     """The depth stage's last pass on the labelling maps (``selfsup.pseudo_complete``): planes, sky
     and refinement (``depth.planes``, ``depth.refine``) of every view in ``done``, all computed from
@@ -101,9 +107,8 @@ def complete_maps(conf: PipelineConfig, maps: Workspace, scene: Scene, done: lis
 
     fconf = conf.fusion
     store = MapStore(maps, scene, capacity=fconf.num_sources + 2)
-    have, out = set(done), {}
-    for i in done:
-        sources = [s for s in scene.views[i].sources[:fconf.num_sources] if s in have and s != i]
+    out = {}
+    for i, sources in labelled_sources(scene, done, fconf.num_sources).items():
         if sources:
             out[i] = complete_view(store, i, sources, fconf, conf.depth.planes, conf.depth.refine)[:2]
     for i, (d, c) in out.items():
@@ -125,9 +130,8 @@ def fused_labels(conf: PipelineConfig, ws: Workspace, scene: Scene, done: list[i
                                 max_depth_error=sc.pseudo_max_depth_error or conf.fusion.max_depth_error)
     store = MapStore(LabelMaps(ws.root), scene, capacity=fconf.num_sources + 2,
                      normal_radius=fconf.normal_radius)
-    have, out = set(done), {}
-    for i in done:
-        sources = [s for s in scene.views[i].sources[:fconf.num_sources] if s in have and s != i]
+    out = {}
+    for i, sources in labelled_sources(scene, done, fconf.num_sources).items():
         d, views = validated_depth(store, i, sources, fconf)
         out[i] = (d, support_weight(views))
     return out

@@ -15,9 +15,9 @@ its own depth; the mean of the two best sources, so one occluded source does not
 
 A pixel keeps its depth where the photo is flat (patch variance below ``min_variance``), the best
 cost is above ``max_cost`` (1 − NCC), or the best k is an end of the search. Plane-filled pixels
-are refined too. Large maps get fewer rounds
-(``budget``). Costs are kept as running
-minima (memory O(H·W), not a cost volume).
+are refined too (seed 951, 12 views 480×360, leaving them alone: depth within 1 % +0.003 but F@2
+facade_weak 0.268 → 0.265, weak 0.376 → 0.374). Large maps get fewer rounds (``budget``). Costs are
+kept as running minima (memory O(H·W), not a cost volume).
 """
 
 from __future__ import annotations

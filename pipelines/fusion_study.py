@@ -35,19 +35,15 @@ def prepare(preset: str, seed: int, views: int, width: int, height: int, out: Pa
             sets: list[str] | None = None) -> tuple[Path, Path]:
     """Scene folder and a workspace with depth maps (GT cameras, shipped network, no adaptation;
     ``sets``: ``depth.*`` overrides, e.g. of its last pass, which reruns when they change)."""
-    import yaml
-
     from patchrecon import depth, sfm, synthetic
     from patchrecon import views as views_stage
+    from patchrecon.cli.app import build_config
 
     name = f"{preset}-s{seed}-{views}v-{width}x{height}"
     scene = synthetic.generate(preset, out / "scenes" / name, seed=seed, num_views=views,
                                width=width, height=height)
     ws = out / "ws" / name
-    conf = config_preset("default")
-    for item in sets or []:
-        k, _, v = item.partition("=")
-        replace_path(conf, k, yaml.safe_load(v))
+    conf = build_config("default", None, sets)
     if not (ws / "depth").is_dir() or not any((ws / "depth").glob("*.depth.pfm")):
         sfm.main(conf.sfm, scene / "images", ws, cameras=scene / "gt_colmap")
         views_stage.main(conf.views, ws)
