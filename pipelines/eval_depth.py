@@ -158,23 +158,30 @@ def table(results: dict[str, dict]) -> str:
 GAIN_KEYS = ("within1", "weak_within1", "f2")
 
 
-def gains(results: dict[str, dict], base: str) -> str:
+def gains(results: dict[str, dict], base: str | None = None) -> str:
     """Markdown: per weights, the mean over scenes of its paired difference to ``base`` ± the standard
-    error of that mean (scene-to-scene spread / √n) and the scenes it wins, per key in GAIN_KEYS."""
+    error of that mean (scene-to-scene spread / √n) and the scenes it wins, per key in GAIN_KEYS.
+    ``base`` None: each weights against the one before it (the steps of a chain, e.g. old → new →
+    + selfsupervise → + pseudo-label round)."""
     lines = ["| weights | vs | " + " | ".join(f"Δ {k} (± s.e.; wins)" for k in GAIN_KEYS) + " |",
              "|---" * (len(GAIN_KEYS) + 2) + "|"]
-    for name, per_scene in results.items():
-        if name == base:
+    names = list(results)
+    for k, name in enumerate(names):
+        ref = names[k - 1] if base is None else base
+        if name == ref or (base is None and k == 0):
             continue
-        cells = []
-        for k in GAIN_KEYS:
-            pairs = [(r.get(k), results[base].get(s, {}).get(k)) for s, r in per_scene.items()]
-            d = np.array([a - b for a, b in pairs if a is not None and b is not None
-                          and np.isfinite(a) and np.isfinite(b)])
-            se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
-            cells.append(f"{d.mean():+.4f} ± {se:.4f}; {int((d > 0).sum())}/{len(d)}" if len(d) else "–")
-        lines.append(f"| {name} | {base} | " + " | ".join(cells) + " |")
+        lines.append(f"| {name} | {ref} | " + " | ".join(_gain_cell(results[name], results[ref], key)
+                                                       for key in GAIN_KEYS) + " |")
     return "\n".join(lines)
+
+
+def _gain_cell(per_scene: dict, base: dict, key: str) -> str:
+    """'+mean ± s.e.; wins/n' of the paired differences on the scenes both have a finite ``key`` for."""
+    pairs = [(r.get(key), base.get(s, {}).get(key)) for s, r in per_scene.items()]
+    d = np.array([a - b for a, b in pairs
+                  if a is not None and b is not None and np.isfinite(a) and np.isfinite(b)])
+    se = d.std(ddof=1) / np.sqrt(len(d)) if len(d) > 1 else float("nan")
+    return f"{d.mean():+.4f} ± {se:.4f}; {int((d > 0).sum())}/{len(d)}" if len(d) else "–"
 
 
 def main(argv: list[str] | None = None) -> int:
@@ -193,6 +200,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--textures", type=Path, default=None, help="photo folder of the photo presets")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="views/depth/fusion config override for every checkpoint (repeatable)")
+    p.add_argument("--chain", action="store_true", help="paired differences of each checkpoint to the one "
+                   "before it (default: to the first)")
     args = p.parse_args(argv)
     setup_logging(False)
     clash = set(args.seeds) & set(TRAIN_SEEDS)
@@ -213,7 +222,8 @@ def main(argv: list[str] | None = None) -> int:
     asked_results = {n: {k: r for k, r in results[n].items() if k in asked} for n in names}
     md = table(asked_results)
     if len(names) > 1:
-        md += "\n\nPaired differences over the scenes:\n\n" + gains(asked_results, names[0])
+        base = None if args.chain else names[0]
+        md += "\n\nPaired differences over the scenes:\n\n" + gains(asked_results, base)
     (args.out / "depth.md").write_text(md + "\n")
     print(md)
     return 0

@@ -30,3 +30,17 @@ def test_gains_are_paired_means_with_their_standard_error_and_wins() -> None:
     se = float(cells[4].split("± ")[1].split(";")[0])
     assert se == pytest.approx(0.0153 / 3 ** 0.5, abs=1e-4)  # s.d. 0.0153
     assert not any(line.startswith("| old |") for line in md.splitlines())  # not compared with itself
+
+
+def test_chained_gains_compare_each_step_with_the_one_before() -> None:
+    def scenes(a: float, b: float) -> dict:
+        return {"s1": {"within1": a, "weak_within1": 0.1, "f2": 0.3},
+                "s2": {"within1": b, "weak_within1": 0.2, "f2": 0.4}}
+
+    old, new, sup = scenes(0.50, 0.60), scenes(0.55, 0.63), scenes(0.56, 0.65)
+    md = eval_depth.gains({"old": old, "new": new, "sup": sup})
+    rows = {line.split("|")[1].strip(): [c.strip() for c in line.strip("|").split("|")]
+            for line in md.splitlines() if line.startswith("| ") and "Δ" not in line}
+    assert set(rows) == {"new", "sup"}
+    assert rows["new"][1] == "old" and rows["new"][2] == "+0.0400 ± 0.0100; 2/2"  # 0.05, 0.03
+    assert rows["sup"][1] == "new" and rows["sup"][2] == "+0.0150 ± 0.0050; 2/2"  # 0.01, 0.02 (not vs old)
