@@ -120,8 +120,10 @@ def synthetic_workspace(root: Path, preset: str, seed: int, views: int, width: i
     return scene, ws
 
 
-def real_scenes(root: Path, max_image_size: int) -> list[Path]:
-    """Workspaces of the real scenes with GT cameras (sfm --cameras, views); skipped when absent."""
+def real_scenes(root: Path, sizes: list[int]) -> list[Path]:
+    """Workspaces of the real scenes with GT cameras (sfm --cameras, views) at each longest side of
+    ``sizes`` (one size: root/real_<name>; several: root/real_<name>_<size>, the same photos at each
+    scale); skipped when absent."""
     from patchrecon import sfm, views
     from patchrecon.config import SfMConfig, ViewsConfig
 
@@ -131,10 +133,11 @@ def real_scenes(root: Path, max_image_size: int) -> list[Path]:
         if not (src / "images").is_dir() or not (src / "gt_colmap").is_dir():
             logger.warning(f"{src} not available: not used for training")
             continue
-        ws = root / f"real_{name}"
-        sfm.main(SfMConfig(max_image_size=max_image_size), src / "images", ws, cameras=src / "gt_colmap")
-        views.main(ViewsConfig(), ws)
-        out.append(ws)
+        for size in sizes:
+            ws = root / (f"real_{name}" if len(sizes) == 1 else f"real_{name}_{size}")
+            sfm.main(SfMConfig(max_image_size=size), src / "images", ws, cameras=src / "gt_colmap")
+            views.main(ViewsConfig(), ws)
+            out.append(ws)
     return out
 
 
@@ -330,7 +333,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--views", type=int, default=8, help="views per synthetic scene")
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
-    p.add_argument("--real-max-size", type=int, default=400, help="longest side of the real scenes")
+    p.add_argument("--real-max-size", type=int, nargs="+", default=[400], help="longest side of the real "
+                   "scenes; several: each scene at every size (train.max_image_size must allow the largest)")
     p.add_argument("--no-real", action="store_true", help="synthetic scenes only")
     p.add_argument("--presets", nargs="*", default=list(TRAIN_PRESETS), help="synthetic presets to train on "
                    "(none: the real scenes only)")
