@@ -64,8 +64,20 @@ real scenes only 0.499 / 0.161 / 0.425, 0.901 / 0.916;
 features frozen (``train.freeze=[features]``, the regularisers alone) 0.562 / 0.277 / 0.450, 0.929 /
 0.897; the same with real scenes ×3 0.574 / 0.319 / 0.461, 0.919 / 0.913.
 None wins everywhere (synthetic gains cost the real scenes, real weight costs the synthetic presets
-and Sceaux's ground), so the default stays. Next: depth at the real scenes' size in training (Sceaux
-runs at 2000 px, training sees 320 px), and more real photo sets."""
+and Sceaux's ground), so the default stays.
+
+Stop 21, the real scenes at their size (fresh data, same recipe, 200 steps from the default; the base
+workspaces rebuilt, so the default's real figures moved): default 0.572 / 0.298 / 0.458, templeSR /
+dinoSR 0.942 / 0.929, Sceaux lower third 0.528 (3.38M points);
+completed labels again (r1c) 0.586 / 0.330 / 0.466 (+0.014 ± 0.008 within 1 %, F@2 +0.009 ± 0.003,
+7/8 presets), 0.939 / 0.910, 0.524 (3.50M); fused templeSR 312k → 306k, dinoSR 605k → 577k points
+(inside the silhouettes unchanged);
+the real scenes at 640 px (``--real-max-size 640``, ``train.max_image_size=640``: the depth stage's
+size for them) 0.576 / 0.310 / 0.469 (within 1 % +0.004 ± 0.007, the gain the weak preset's alone),
+0.942 / 0.930, but Sceaux 0.483 (3.12M);
+both sizes (``--real-max-size 400 640``) 0.563 / 0.283 / 0.475 (within 1 % lower on 8/8), 0.942 /
+0.932. The real scenes at their own size keep their depths, and cost the synthetic presets and
+Sceaux's ground as weight on them did before: the default stays."""
 REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
 
@@ -191,6 +203,44 @@ def export(run: Path, target: Path = DEFAULT_OUT) -> Path:
     return target
 
 
+def soup(runs: list[Path], out: Path, command: str) -> Path:
+    """The mean of several runs' last weights (a model soup: fine-tunes of one start averaged, as in
+    Wortsman et al. 2022) written as the run OUT (OUT/checkpoints/last.pt, OUT/pretrain.json), so it is
+    exported and carded like any run. The runs must start from the same weights and have the same
+    parameters; each one's provenance is kept as an ``ingredient``. Its step and wall time are the
+    ingredients' sums (the training it took)."""
+    import torch
+
+    from patchrecon.errors import PatchreconError
+
+    ckpts = [torch.load(r / "checkpoints" / "last.pt", map_location="cpu", weights_only=False) for r in runs]
+    provs = [provenance(r, c) for r, c in zip(runs, ckpts, strict=True)]
+    starts = {init_of(q) for q in provs}
+    if len(runs) < 2 or len(starts) != 1 or "" in starts:
+        raise PatchreconError(f"--soup needs two or more runs fine-tuned from one start (starts: "
+                              f"{sorted(starts)})")
+    keys = set(ckpts[0]["model"])
+    if any(set(c["model"]) != keys or any(c["model"][k].shape != ckpts[0]["model"][k].shape for k in keys)
+           for c in ckpts):
+        raise PatchreconError("--soup: the runs' networks have different parameters")
+    mean = {k: (sum(c["model"][k].float() for c in ckpts) / len(ckpts)) if v.is_floating_point() else v
+            for k, v in ckpts[0]["model"].items()}
+    merged = {**{k: ckpts[0][k] for k in ("model_conf", "config", "kind") if k in ckpts[0]}, "model": mean,
+              "step": sum(int(c.get("step", 0)) for c in ckpts),
+              "elapsed_s": sum(float(c.get("elapsed_s", 0.0)) for c in ckpts)}
+    (out / "checkpoints").mkdir(parents=True, exist_ok=True)
+    torch.save(merged, out / "checkpoints" / "last.pt")
+    first = provs[0]
+    record = {"command": command, "train_set": first.get("train_set", []), "teacher": first.get("teacher"),
+              "data": list(dict.fromkeys(d for q in provs for d in q.get("data", []))),
+              "real_repeat": first.get("real_repeat", 1), "machine": first.get("machine"),
+              "parent": first.get("parent", {}),
+              "ingredients": [{k: v for k, v in q.items() if k != "parent"} for q in provs]}
+    (out / "pretrain.json").write_text(json.dumps(record, indent=2))
+    logger.info(f"soup of {len(runs)} runs → {out / 'checkpoints' / 'last.pt'}")
+    return out / "checkpoints" / "last.pt"
+
+
 def provenance(run: Path, ckpt: dict) -> dict:
     """Where the weights came from: recipe, data, steps, wall time, machine, last loss terms, and for
     a run started from other weights (``train.init_weights``) theirs as ``parent`` (the lineage,
@@ -268,6 +318,16 @@ hundreds of steps); the rate halves every 4 epochs of ~170 samples instead of th
 DTU (which would stop learning within the budget)."""
 
 
+def ingredients_table(prov: dict) -> str:
+    """Markdown: one row per run a soup averages (command, steps, wall time, overrides beyond TRAIN_SET)."""
+    rows = ["| ingredient | command | steps | wall time | overrides |", "|---|---|---|---|---|"]
+    for n, g in enumerate(prov.get("ingredients", []), 1):
+        sets = " ".join(x for x in g.get("train_set", []) if x not in TRAIN_SET)
+        minutes = g.get("elapsed_s", 0) / 60
+        rows.append(f"| {n} | `{g.get('command', '?')}` | {g.get('step')} | {minutes:.1f} min | `{sets}` |")
+    return "\n".join(rows)
+
+
 def recipe_note(prov: dict) -> str:
     """Why the recipe looks as it does: the base recipe's reasons, or the fine-tuning run's start."""
     init = init_of(prov)
@@ -275,6 +335,12 @@ def recipe_note(prov: dict) -> str:
         return BASE_NOTE
     teacher = prov.get("teacher") or "none"
     total = sum(g.get("elapsed_s", 0) for g in lineage(prov)) / 60
+    if prov.get("ingredients"):
+        return (f"The mean of the weights of {len(prov['ingredients'])} runs fine-tuned from "
+                f"`{Path(init).name}` (a model soup), each on the pseudo-labels of teacher "
+                f"`{Path(teacher).name}`:\n\n"
+                f"{ingredients_table(prov)}\n\nLineage ({total:.0f} min of training in all):\n\n"
+                f"{lineage_table(prov)}\n\n{BASE_NOTE}")
     return (f"Fine-tuned from `{Path(init).name}`, pseudo-labels of teacher `{Path(teacher).name}` on every "
             f"training scene (`--teacher`); the overrides of the base recipe apply (reasons below). "
             f"Lineage ({total:.0f} min of training in all):\n\n{lineage_table(prov)}\n\n{BASE_NOTE}")
@@ -354,9 +420,14 @@ def main(argv: list[str] | None = None) -> int:
                    "top of the recipe; with --init and --teacher")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
                    help="config override on top of the recipe (repeatable)")
+    p.add_argument("--soup", type=Path, nargs="+", default=None, metavar="RUN",
+                   help="OUT becomes the mean of these runs' weights (fine-tunes of one start), then "
+                   "exported")
     args = p.parse_args(argv)
     setup_logging(False)
-    if not args.export_only:
+    if args.soup:
+        soup(args.soup, args.out, " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]))
+    elif not args.export_only:
         from patchrecon.train import train
 
         t0 = time.time()

@@ -38,3 +38,31 @@ def test_a_fine_tuned_run_names_every_generation(tmp_path: Path) -> None:
     torch.save({"step": 1, "model": {}, "provenance": {"command": "x", "step": 7}}, exported)
     assert pretrain.provenance_of(exported) == {"command": "x", "step": 7}
     assert pretrain.recipe_note({"train_set": []}) == pretrain.BASE_NOTE  # random init: the base recipe
+
+
+def test_a_soup_averages_the_runs_and_names_its_ingredients(tmp_path: Path) -> None:
+    import pytest
+
+    from patchrecon.errors import PatchreconError
+
+    base = _run(tmp_path, "base", 2790, 72.0, ["train.height=128"])
+    runs = []
+    for name, value, minutes in (("a", 1.0, 10.0), ("b", 3.0, 12.0)):
+        sets = ["train.height=128", f"train.init_weights={base}", f"train.lr={value}"]
+        _run(tmp_path, name, 200, minutes, sets, teacher=str(base))
+        ckpt = torch.load(tmp_path / name / "checkpoints" / "last.pt", weights_only=False)
+        ckpt["model"] = {"w": torch.full((2, 2), value), "n": torch.tensor(7)}
+        torch.save(ckpt, tmp_path / name / "checkpoints" / "last.pt")
+        runs.append(tmp_path / name)
+    out = pretrain.soup(runs, tmp_path / "soup", "pretrain.py --soup a b")
+    merged = torch.load(out, weights_only=False)
+    assert torch.equal(merged["model"]["w"], torch.full((2, 2), 2.0)) and int(merged["model"]["n"]) == 7
+    assert merged["step"] == 400 and merged["elapsed_s"] == 22 * 60
+    prov = pretrain.provenance_of(out)
+    assert [g["step"] for g in pretrain.lineage(prov)] == [2790, 400]  # the start, then the soup
+    note = pretrain.recipe_note(prov)
+    assert "mean of the weights of 2 runs" in note and "train.lr=1.0" in note and "train.lr=3.0" in note
+    assert "94 min of training in all" in note
+    other = _run(tmp_path, "c", 200, 5.0, ["train.height=128"])  # from random init: not a fine-tune of base
+    with pytest.raises(PatchreconError, match="one start"):
+        pretrain.soup([runs[0], other.parent.parent], tmp_path / "bad", "x")
