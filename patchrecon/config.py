@@ -493,7 +493,10 @@ class FusionConfig:
     confidence on, already failed there (0.267 against 0.277). Tried on 951 without closing it:
     share 0.4 / 0.5 (0.270 / 0.271), the dynamic rule (0.270; weak 0.347), max_depth_error 0.005
     (0.268), seen angle 25° / 60°, no occlusion in the seen count (0.275; with share 0.4 0.277 but
-    hard 0.244)."""
+    hard 0.244). Free-space violations (sources whose own depth lies > 5 % behind the point) are more
+    frequent at wrong pixels, but as a condition (none allowed, or agreeing minus violating sources ≥
+    the need) they raise facade_weak's kept-pixel precision only 0.681 → 0.70 (N2 = 4: 0.750) and cost
+    weak 116k right pixels for 53k wrong ones (stop 21, pixel counts against GT depth)."""
     adaptive_min: int = 2
     """Fewest agreeing sources the adaptive rules accept."""
     adaptive_max: int = 4

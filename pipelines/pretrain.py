@@ -77,7 +77,13 @@ size for them) 0.576 / 0.310 / 0.469 (within 1 % +0.004 ± 0.007, the gain the w
 0.942 / 0.930, but Sceaux 0.483 (3.12M);
 both sizes (``--real-max-size 400 640``) 0.563 / 0.283 / 0.475 (within 1 % lower on 8/8), 0.942 /
 0.932. The real scenes at their own size keep their depths, and cost the synthetic presets and
-Sceaux's ground as weight on them did before: the default stays."""
+Sceaux's ground as weight on them did before.
+The soup of r1c and the 640-px run (``--soup``, their mean weights) on 931: 0.590 / 0.347 / 0.466
+(F@2 +0.009 ± 0.003, 7/8), templeSR / dinoSR 0.939 / 0.927 (−0.002 each). On the report seed 991,
+never used to choose: old 0.555 / 0.262 / 0.459, soup 0.577 / 0.330 / 0.464 — within 1 % +0.021 ±
+0.022 (4/8 presets), F@2 +0.006 ± 0.011 (3/8): the weak preset gains 0.385 → 0.558 (F@2 0.254 →
+0.332), facade_weak 0.413 → 0.445, while rich, specular, noisy and hard lose up to 0.02 (hard's
+F@2 0.163 → 0.138). A gain on weak texture only, within the noise elsewhere: the default stays."""
 REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
 
