@@ -180,7 +180,7 @@ def reproject(
     Example:
         >>> K = torch.tensor([[[100., 0, 15.5], [0, 100, 11.5], [0, 0, 1]]])
         >>> uv, z = reproject(torch.full((1, 24, 32), 2.0), K, K, torch.eye(4)[None])
-        >>> uv[0, 3, 5].tolist(), z[0, 3, 5].item()
+        >>> [round(c, 4) for c in uv[0, 3, 5].tolist()], z[0, 3, 5].item()  # CPUs differ in the last bits
         ([5.0, 3.0], 2.0)
     """
     B, H, W = depth_ref.shape
