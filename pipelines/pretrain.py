@@ -86,6 +86,8 @@ never used to choose: old 0.555 / 0.262 / 0.459, soup 0.577 / 0.330 / 0.464 — 
 F@2 0.163 → 0.138). A gain on weak texture only, within the noise elsewhere: the default stays."""
 REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
+EXPORTED = ("model", "model_conf", "step", "config", "kind")
+"""What an exported checkpoint keeps of a run's (no optimiser state)."""
 
 TRAIN_SET = [
     # 2 CPU cores: small crops (a 288x224 fp32 step takes ~25 s here, a 160x128 one a few seconds).
@@ -151,8 +153,8 @@ def real_scenes(root: Path, sizes: list[int]) -> list[Path]:
         if not (src / "images").is_dir() or not (src / "gt_colmap").is_dir():
             logger.warning(f"{src} not available: not used for training")
             continue
-        for size in sizes:
-            ws = root / (f"real_{name}" if len(sizes) == 1 else f"real_{name}_{size}")
+        for size in dict.fromkeys(sizes):  # a size given twice is one workspace
+            ws = root / (f"real_{name}" if len(set(sizes)) == 1 else f"real_{name}_{size}")
             sfm.main(SfMConfig(max_image_size=size), src / "images", ws, cameras=src / "gt_colmap")
             views.main(ViewsConfig(), ws)
             out.append(ws)
@@ -200,7 +202,7 @@ def export(run: Path, target: Path = DEFAULT_OUT) -> Path:
     from patchrecon.workspace import atomic_path
 
     ckpt = torch.load(run / "checkpoints" / "last.pt", map_location="cpu", weights_only=False)
-    keep = {k: ckpt[k] for k in ("model", "model_conf", "step", "config", "kind") if k in ckpt}
+    keep = {k: ckpt[k] for k in EXPORTED if k in ckpt}
     keep["model"] = {k: v.to(torch.float32) for k, v in keep["model"].items()}
     keep["provenance"] = provenance(run, ckpt)
     with atomic_path(target) as tmp:
@@ -219,6 +221,9 @@ def soup(runs: list[Path], out: Path, command: str) -> Path:
 
     from patchrecon.errors import PatchreconError
 
+    missing = [str(r) for r in runs if not (r / "checkpoints" / "last.pt").is_file()]
+    if missing:
+        raise PatchreconError(f"--soup: no checkpoints/last.pt in {', '.join(missing)}")
     ckpts = [torch.load(r / "checkpoints" / "last.pt", map_location="cpu", weights_only=False) for r in runs]
     provs = [provenance(r, c) for r, c in zip(runs, ckpts, strict=True)]
     starts = {init_of(q) for q in provs}
@@ -231,7 +236,7 @@ def soup(runs: list[Path], out: Path, command: str) -> Path:
         raise PatchreconError("--soup: the runs' networks have different parameters")
     mean = {k: (sum(c["model"][k].float() for c in ckpts) / len(ckpts)) if v.is_floating_point() else v
             for k, v in ckpts[0]["model"].items()}
-    merged = {**{k: ckpts[0][k] for k in ("model_conf", "config", "kind") if k in ckpts[0]}, "model": mean,
+    merged = {**{k: ckpts[0][k] for k in EXPORTED if k in ckpts[0]}, "model": mean,
               "step": sum(int(c.get("step", 0)) for c in ckpts),
               "elapsed_s": sum(float(c.get("elapsed_s", 0.0)) for c in ckpts)}
     (out / "checkpoints").mkdir(parents=True, exist_ok=True)
@@ -431,8 +436,14 @@ def main(argv: list[str] | None = None) -> int:
                    "exported")
     args = p.parse_args(argv)
     setup_logging(False)
+    command = " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])])
     if args.soup:
-        soup(args.soup, args.out, " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]))
+        from patchrecon.errors import PatchreconError
+
+        try:
+            soup(args.soup, args.out, command)
+        except PatchreconError as e:
+            sys.exit(f"pretrain: {e}")
     elif not args.export_only:
         from patchrecon.train import train
 
@@ -449,7 +460,7 @@ def main(argv: list[str] | None = None) -> int:
         conf = train_config(args.device, args.minutes, args.epochs, extra)
         labels = label_scenes(conf, data, resolve_weights(args.teacher)) if args.teacher else {}
         args.out.mkdir(parents=True, exist_ok=True)
-        record = {"command": " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])]),
+        record = {"command": command,
                   "data": list(dict.fromkeys(p.name for p in data)), "real_repeat": args.real_repeat,
                   "machine": machine(args.device),
                   "train_set": TRAIN_SET + extra, "data_seconds": round(time.time() - t0, 1),
