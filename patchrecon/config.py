@@ -409,6 +409,30 @@ class PlanesConfig:
     silhouettes."""
     min_support: int = 50
     """Confirmed pixels a region needs for a plane."""
+    support_reach: int = 2
+    """In a blank region (``blank_std``) only the confirmed pixels on its edge band and at most this
+    many px inside it support its plane (-1: all of them), and the plane replaces the confirmed
+    depths deeper inside that are off it (by more than ``tolerance``). Fusion confirms the network's
+    consistent guesses on a blank surface too: on seed 951 (12 views 480×360, shipped network) the
+    edge band's confirmed depths were 0.75–1.0 within 1 %, those more than 6 px inside 0.03–0.4, and
+    RANSAC over all of them took the guesses' plane (weak's floor: 30 % of its support on the true
+    plane, 32 % on the guesses'). Chosen there on the fill alone (within 1 %, weak 0.452 → 0.610 /
+    0.644 / 0.642 at reach 1 / 2 / 3, + replacing the deep guesses 0.665; facade_weak 0.478 → 0.543).
+    The whole depth stage, fused at the defaults, F@2 (``pipelines/fusion_study.py``, old → new):
+    seed 951 weak 0.380 → 0.678, facade_weak 0.265 → 0.369; held-out seed 973 weak 0.292 → 0.441,
+    facade_weak 0.266 → 0.410 (depth within 1 %: 0.259 → 0.397, 0.551 → 0.632), the other seven
+    presets within ±0.01 (each region now draws from its own generator, which alone moved hard by
+    +0.006 / +0.010). Real scenes, where no region below the top row is blank: dinoSR SfM agreement
+    0.929 → 0.926, 605k → 606k points; templeSR 0.942, 312k; Sceaux lower third 0.528 → 0.527 (the
+    same 0.527 with the blank test off: the draws). Without the blank test (every region) dinoSR
+    fell to 0.919–0.924 and Sceaux's ground to 0.514–0.516."""
+    blank_std: float = 0.35
+    """A region is blank when the median local spread of its photo (standard deviation over 5×5 px,
+    grey levels, after the 1-px blur) is below this (0: none is). Measured per region: the synthetic
+    blank surfaces 0.2 (weak, facade_weak), hard's 0.5 (noise, exposure changes); Sceaux's gravel and
+    facade 0.6–1.1, dinoSR's plaster 1.0–2.8, the textured presets 0.7–3. On real photos, sensor
+    noise keeps most surfaces above it: there the network sees something and its confirmed depths
+    inside a region are kept as support."""
     tolerance: float = 0.015
     """Relative depth error of a plane's inliers."""
     min_inliers: float = 0.25
@@ -419,7 +443,9 @@ class PlanesConfig:
     skip_top: bool = True
     """Regions that reach the photo's top row get no plane: outdoors that is the sky, to which the
     network gives far depths consistent enough across views for fusion to confirm a plane (Sceaux's
-    blue sky took one)."""
+    blue sky took one). Measured again with the edge-band support on every region (seed 951): off,
+    facade_weak's F@2 0.351 → 0.324 (its wall and sky are one region and the wall's plane covers the
+    sky), facade 0.777 → 0.764."""
     iterations: int = 1000
     """RANSAC hypotheses per region."""
     sky: bool = True
@@ -487,7 +513,10 @@ class FusionConfig:
     must agree: ≤ 6 → 2, 7–9 → 3, 10+ → 4. 0.3 (10 → 3) was chosen on 9 synthetic presets (seed 11,
     12 views) and three real scenes; 0.33 on seed 951 (12 views 480×360) with the photometric
     confidence on (``depth.refine.confidence``), where it was ≥ the best fixed N2 on all 8 presets;
-    0.35 cost hard 0.001 and Sceaux's lower-third coverage 0.03. Not met at the current defaults
+    0.35 cost hard 0.001 and Sceaux's lower-third coverage 0.03. Since the planes' edge support
+    (``PlanesConfig.support_reach``, stop 22) it is ≥ the best fixed N2 on all 9 presets of seed 951
+    and of held-out seed 973 (facade_weak 0.369 ≥ 0.358 and 0.410 ≥ 0.394; hard 0.2812 = N2 = 2 on
+    973): the wrong pixels it let in were the blank wall's, which now carry its plane. Before that
     (confidence off), fusion_study.py F@2 on seed 951: facade_weak 0.268 against N2 = 4's 0.285
     (facade 0.770 ≥ 0.767, weak 0.376 ≥ 0.376, hard 0.254 = N2 = 2); held-out seed 973, with the
     confidence on, already failed there (0.267 against 0.277). Tried on 951 without closing it:
@@ -496,7 +525,10 @@ class FusionConfig:
     hard 0.244). Free-space violations (sources whose own depth lies > 5 % behind the point) are more
     frequent at wrong pixels, but as a condition (none allowed, or agreeing minus violating sources ≥
     the need) they raise facade_weak's kept-pixel precision only 0.681 → 0.70 (N2 = 4: 0.750) and cost
-    weak 116k right pixels for 53k wrong ones (stop 21, pixel counts against GT depth)."""
+    weak 116k right pixels for 53k wrong ones (stop 21, pixel counts against GT depth). Neither did
+    (stop 22) the triangulation angle of the agreeing sources, the share of kept pixels around a
+    pixel, nor ignoring the sources' unconfident depths (kept pixels needing fewer than 4 sources
+    were 0.50 right on facade_weak, 0.69 on weak, whatever the signal)."""
     adaptive_min: int = 2
     """Fewest agreeing sources the adaptive rules accept."""
     adaptive_max: int = 4

@@ -9,6 +9,9 @@ white floor, a wall, plaster): fusion keeps little of it. Per view, after every 
    edges dilated by 1 px), each at least ``min_region`` of the view: the blank surfaces;
 2. **support** — the pixels fusion's own rule confirms on the network's maps
    (``fusion.validated_depth``), counted for the region within 3 px of it (texture lies on its edges);
+   in a *blank* region (the photo's local spread below ``blank_std``) only those on its edge band
+   and at most ``support_reach`` px inside it: deeper in, fusion also confirms the network's
+   consistent guesses, and the plane replaces those that are off it;
 3. **plane** — RANSAC on the support of inverse depth affine in the pixel coordinates (exact for a
    plane: 1/d = a·x + b·y + c); accepted when it explains ``min_inliers`` of the support, spread over
    the region (``min_spread``), and the region does not reach the photo's top row (``skip_top``: the
@@ -106,6 +109,43 @@ def grown(labels: np.ndarray, radius: int = SUPPORT_RADIUS) -> np.ndarray:
     return out
 
 
+def edge_reach(labels: np.ndarray, reach: int) -> np.ndarray:
+    """(H, W) bool: the pixels outside every region (the edge bands) and those at most ``reach`` px
+    inside one (every pixel when ``reach`` < 0).
+
+    Example:
+        >>> labels = np.zeros((1, 9), np.int32); labels[0, 1:8] = 1
+        >>> edge_reach(labels, 2).astype(int).tolist()
+        [[1, 1, 1, 0, 0, 0, 1, 1, 1]]
+    """
+    if reach < 0:
+        return np.ones(labels.shape, bool)
+    inner = cv2.distanceTransform((labels > 0).astype(np.uint8), cv2.DIST_L2, cv2.DIST_MASK_PRECISE)
+    return inner <= reach
+
+
+def blank_regions(grey: np.ndarray, labels: np.ndarray, level: float) -> np.ndarray:
+    """(labels.max() + 1,) bool: the regions of ``labels`` (H, W) whose median local spread of ``grey``
+    (H, W) float (standard deviation over 5×5 px) is below ``level`` grey levels; index 0 is False.
+
+    Example:
+        >>> labels = np.zeros((20, 40), np.int32); labels[:, :20], labels[:, 20:] = 1, 2
+        >>> grey = np.full((20, 40), 200.0); grey[:, 20:] += np.random.default_rng(0).normal(0, 3, (20, 20))
+        >>> blank_regions(grey, labels, 0.35).tolist()
+        [False, True, False]
+    """
+    from scipy import ndimage
+
+    g = grey.astype(np.float32)
+    mean = cv2.blur(g, (5, 5))
+    spread = np.sqrt(np.maximum(cv2.blur(g * g, (5, 5)) - mean * mean, 0))
+    out = np.zeros(int(labels.max()) + 1, bool)
+    ids = np.unique(labels[labels > 0])
+    if len(ids):
+        out[ids] = np.asarray(ndimage.median(spread, labels, ids)) < level
+    return out
+
+
 def fit_plane(x: np.ndarray, y: np.ndarray, q: np.ndarray, conf: PlanesConfig,
               rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray] | None:
     """RANSAC fit of q = a·x + b·y + c (q: inverse depth (N,), x, y (N,)), refined by least squares on
@@ -138,18 +178,29 @@ def minor_spread(x: np.ndarray, y: np.ndarray) -> float:
 
 
 def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf: PlanesConfig,
-               rng: np.random.Generator, bounds: tuple[float, float]) -> tuple[np.ndarray, np.ndarray]:
+               rng: np.random.Generator, bounds: tuple[float, float],
+               grey: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """``depth`` (H, W) with the unconfirmed pixels of every region that a plane fits replaced by the
-    plane's depth; ``support`` (H, W): confirmed depth, 0 elsewhere → (depth, filled (H, W) bool)."""
+    plane's depth; ``support`` (H, W): confirmed depth, 0 elsewhere → (depth, filled (H, W) bool).
+    A blank region (``blank_regions`` of the photo ``grey`` (H, W); every region when None) takes its
+    plane from the support on its edge band and at most ``support_reach`` px inside, and the plane
+    also replaces its confirmed depths deeper inside that are off it by more than ``tolerance``."""
     h, w = depth.shape
     x, y = np.meshgrid(np.arange(w, dtype=np.float64) / w, np.arange(h, dtype=np.float64) / w)
     out, filled = depth.copy(), np.zeros((h, w), bool)
     near = grown(labels)
+    reach = edge_reach(labels, conf.support_reach)
+    blank = (blank_regions(grey, labels, conf.blank_std) if grey is not None
+             else np.ones(int(labels.max()) + 1, bool))
+    seed = int(rng.integers(2**31))
     for r in np.unique(labels[labels > 0]):
+        region_rng = np.random.default_rng((seed, int(r)))  # one region's draws do not move another's
         sup = (near == r) & (support > 0)
+        if blank[r]:
+            sup &= reach
         if sup.sum() < conf.min_support:
             continue
-        fit = fit_plane(x[sup], y[sup], 1.0 / support[sup].astype(np.float64), conf, rng)
+        fit = fit_plane(x[sup], y[sup], 1.0 / support[sup].astype(np.float64), conf, region_rng)
         if fit is None or fit[1].mean() < conf.min_inliers:
             continue
         plane, inliers = fit
@@ -160,6 +211,10 @@ def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf:
         if spread < conf.min_spread * minor_spread(x[region], y[region]):
             continue  # support along a line (one edge of a strip) leaves the plane's tilt free
         target = region & (support <= 0)
+        if blank[r]:  # the confirmed guesses the plane did not rest on, where they are off it
+            deep = region & (support > 0) & ~reach
+            q = plane[0] * x[deep] + plane[1] * y[deep] + plane[2]
+            target[deep] = np.abs(q * support[deep] - 1) > conf.tolerance
         q = plane[0] * x[target] + plane[1] * y[target] + plane[2]
         d = 1.0 / np.maximum(q, 1e-12)
         ok = (q > 0) & (d >= bounds[0]) & (d <= bounds[1])
@@ -270,7 +325,8 @@ def complete_view(store, i: int, sources: list[int], fusion: FusionConfig, conf:
         rgb = store.colors(i).reshape(*depth.shape, 3)
         labels = dim_regions_removed(regions(rgb, conf), rgb.max(axis=2), conf.min_brightness)
         bounds = (view.depth_min or 0.0, view.depth_max or np.inf)
-        out, filled = plane_fill(depth, support, labels, conf, np.random.default_rng(i), bounds)
+        out, filled = plane_fill(depth, support, labels, conf, np.random.default_rng(i), bounds,
+                                 store.grey(i))
         if conf.sky:
             sky = np.isin(labels, sky_labels(store, i, sources, labels, out, conf))
             out[sky], confidence[sky] = 0, 0

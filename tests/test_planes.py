@@ -45,7 +45,7 @@ def test_plane_fill_completes_a_region_from_its_edge_support():
     support = np.zeros((h, w), np.float32)
     support[:5], support[-5:] = truth[:5], truth[-5:]  # confirmed only along two edges
     noisy = (truth * np.random.default_rng(2).uniform(0.8, 1.2, (h, w))).astype(np.float32)
-    conf = PlanesConfig(skip_top=False, min_spread=0.1)
+    conf = PlanesConfig(skip_top=False, min_spread=0.1, support_reach=-1)  # no edge: the image's border
     out, filled = planes.plane_fill(noisy, support, labels, conf, np.random.default_rng(0), (1.0, 1e4))
     assert filled.sum() == h * w - 10 * w
     assert np.abs(out[filled] / truth[filled] - 1).max() < 1e-3
@@ -53,6 +53,46 @@ def test_plane_fill_completes_a_region_from_its_edge_support():
     out2, filled2 = planes.plane_fill(noisy, support, labels, PlanesConfig(), np.random.default_rng(0),
                                       (1.0, 1e4))
     assert not filled2.any() and np.array_equal(out2, noisy)
+
+
+def test_plane_support_is_the_edge_band_not_the_guesses_deep_inside():
+    """A blank region whose edges carry the true plane and whose interior carries a consistent wrong
+    plane (the network's guesses, confirmed by fusion) on many more pixels: the plane comes from the
+    edge band (and replaces the guesses), unless the support reaches everywhere or the photo shows
+    texture there."""
+    h, w = 60, 80
+    x, y = np.meshgrid(np.arange(w) / w, np.arange(h) / w)
+    truth = 1.0 / (0.002 * x + 0.001 * y + 0.001)
+    guess = 1.0 / (0.001 * x + 0.003 * y + 0.0012)
+    labels = np.zeros((h, w), np.int32)
+    labels[1:-1, 1:-1] = 1  # the region; its 1-px frame is the edge
+    support = truth.astype(np.float32).copy()
+    inner = np.zeros((h, w), bool)
+    inner[8:-8, 8:-8] = True
+    support[inner] = guess[inner]
+    support[~inner & (labels > 0)] = 0  # unconfirmed between the edge and the guesses
+    support[::3, ::3][inner[::3, ::3]] = 0  # some unconfirmed pixels inside to fill
+    assert inner.sum() > 4 * ((support > 0) & ~inner).sum()
+    target = (labels > 0) & (support == 0)
+    for reach, want in ((-1, guess), (2, truth)):
+        conf = PlanesConfig(skip_top=False, min_spread=0.1, support_reach=reach)
+        depth = np.where(support > 0, support, truth * 0.5)  # the confirmed pixels hold their depth
+        out, filled = planes.plane_fill(depth, support, labels, conf, np.random.default_rng(0), (1.0, 1e4))
+        assert filled[target].all()
+        assert np.abs(out[target] / want[target] - 1).max() < 1e-3, reach
+    # on the edge band's plane (reach 2), the confirmed guesses deep inside are replaced too where they
+    # are off it (the two planes cross: near the crossing the guesses are within its tolerance)
+    off = inner & (np.abs(guess / truth - 1) > conf.tolerance)
+    assert filled[off].all() and off.sum() > 0.9 * inner.sum()
+    assert np.abs(out[labels > 0] / truth[labels > 0] - 1).max() < conf.tolerance
+    # a region whose photo has texture (spread 3 grey levels) is not blank: every confirmed pixel
+    # supports its plane, as the network saw something there, and none is replaced
+    grey = 150 + np.random.default_rng(3).normal(0, 3, (h, w))
+    out, filled = planes.plane_fill(depth, support, labels, conf, np.random.default_rng(0), (1.0, 1e4), grey)
+    assert np.abs(out[target] / guess[target] - 1).max() < 1e-3 and not filled[(support > 0)].any()
+    flat = np.full((h, w), 150.0)
+    out, _ = planes.plane_fill(depth, support, labels, conf, np.random.default_rng(0), (1.0, 1e4), flat)
+    assert np.abs(out[labels > 0] / truth[labels > 0] - 1).max() < conf.tolerance
 
 
 @pytest.fixture(scope="module")
