@@ -422,7 +422,7 @@ class PlanesConfig:
     seed 951 weak 0.380 → 0.678, facade_weak 0.265 → 0.369; held-out seed 973 weak 0.292 → 0.441,
     facade_weak 0.266 → 0.410 (depth within 1 %: 0.259 → 0.397, 0.551 → 0.632), the other seven
     presets within ±0.01 (each region now draws from its own generator, which alone moved hard by
-    +0.006 / +0.010). Real scenes, where no region below the top row is blank: dinoSR SfM agreement
+    +0.001 / +0.010). Real scenes, where no region below the top row is blank: dinoSR SfM agreement
     0.929 → 0.926, 605k → 606k points; templeSR 0.942, 312k; Sceaux lower third 0.528 → 0.527 (the
     same 0.527 with the blank test off: the draws). Without the blank test (every region) dinoSR
     fell to 0.919–0.924 and Sceaux's ground to 0.514–0.516."""
