@@ -424,8 +424,10 @@ class PlanesConfig:
     presets within ±0.01 (each region now draws from its own generator, which alone moved hard by
     +0.001 / +0.010). Real scenes, where no region below the top row is blank: dinoSR SfM agreement
     0.929 → 0.926, 605k → 606k points; templeSR 0.942, 312k; Sceaux lower third 0.528 → 0.527 (the
-    same 0.527 with the blank test off: the draws). Without the blank test (every region) dinoSR
-    fell to 0.919–0.924 and Sceaux's ground to 0.514–0.516."""
+    same 0.527 with the blank test off: the draws). Without the blank test (every region; measured
+    with the earlier shared draws) dinoSR fell to 0.919–0.924, where the test with those same draws
+    reproduced 0.929 exactly; Sceaux's ground fell to 0.514–0.516, but the test with those draws gave
+    0.519 there too, so on Sceaux the difference is mostly the draws."""
     blank_std: float = 0.35
     """A region is blank when the median local spread of its photo (standard deviation over 5×5 px,
     grey levels, after the 1-px blur) is below this (0: none is). Measured per region: the synthetic

@@ -82,16 +82,24 @@ def regions(rgb: np.ndarray, conf: PlanesConfig) -> np.ndarray:
     return np.where(keep[labels] & (edges == 0), labels, 0).astype(np.int32)
 
 
-def dim_regions_removed(labels: np.ndarray, brightest: np.ndarray, level: float) -> np.ndarray:
-    """``labels`` without the regions whose median brightest channel (``brightest`` (H, W)) is below
-    ``level``: a dim backdrop has too little signal for a plane (templeSR's black cloth)."""
+def region_medians(values: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """(ids, medians): the labels > 0 present in ``labels`` (H, W) and the median of ``values`` (H, W)
+    over each."""
     from scipy import ndimage
 
     ids = np.unique(labels[labels > 0])
     if not len(ids):
+        return ids, np.zeros(0)
+    return ids, np.asarray(ndimage.median(values, labels, ids), np.float64)
+
+
+def dim_regions_removed(labels: np.ndarray, brightest: np.ndarray, level: float) -> np.ndarray:
+    """``labels`` without the regions whose median brightest channel (``brightest`` (H, W)) is below
+    ``level``: a dim backdrop has too little signal for a plane (templeSR's black cloth)."""
+    ids, medians = region_medians(brightest, labels)
+    if not len(ids):
         return labels
-    dim = ids[np.asarray(ndimage.median(brightest, labels, ids)) < level]
-    return np.where(np.isin(labels, dim), 0, labels).astype(labels.dtype)
+    return np.where(np.isin(labels, ids[medians < level]), 0, labels).astype(labels.dtype)
 
 
 def grown(labels: np.ndarray, radius: int = SUPPORT_RADIUS) -> np.ndarray:
@@ -134,15 +142,12 @@ def blank_regions(grey: np.ndarray, labels: np.ndarray, level: float) -> np.ndar
         >>> blank_regions(grey, labels, 0.35).tolist()
         [False, True, False]
     """
-    from scipy import ndimage
-
     g = grey.astype(np.float32)
     mean = cv2.blur(g, (5, 5))
     spread = np.sqrt(np.maximum(cv2.blur(g * g, (5, 5)) - mean * mean, 0))
+    ids, medians = region_medians(spread, labels)
     out = np.zeros(int(labels.max()) + 1, bool)
-    ids = np.unique(labels[labels > 0])
-    if len(ids):
-        out[ids] = np.asarray(ndimage.median(spread, labels, ids)) < level
+    out[ids] = medians < level
     return out
 
 
