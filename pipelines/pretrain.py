@@ -8,7 +8,7 @@ synthetic scenes of every preset plus the real scenes of ../shared/data, then ex
         --set train.max_steps=200 --no-export                 # a pseudo-label round (teacher → student)
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --export-only            # copy weights
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --export-only --no-export \
-        --card runs/eval_default/eval.md                                                # card only
+        --card runs/card/heldout.md runs/card/ablation.md                              # card only
 
 Curriculum (recorded in the model card): one stage at a fixed crop; scenes are generated once into
 OUT/data/ (held-out evaluation scenes use other seeds, see ``EVAL_SEEDS``).
@@ -357,9 +357,12 @@ def recipe_note(prov: dict) -> str:
             f"Lineage ({total:.0f} min of training in all):\n\n{lineage_table(prov)}\n\n{BASE_NOTE}")
 
 
-def write_card(weights: Path, eval_md: Path | None = None) -> Path:
-    """MODEL_CARD.md beside the weights, from the checkpoint's provenance and an evaluation table."""
+def write_card(weights: Path, sections: list[Path] | None = None) -> Path:
+    """MODEL_CARD.md beside the weights, from the checkpoint's provenance, then each markdown file of
+    ``sections`` in order (the evaluation tables, the ablation); a missing file stops with one line."""
     import torch
+
+    from patchrecon.errors import PatchreconError
 
     ckpt = torch.load(weights, map_location="cpu", weights_only=False)
     prov, mc = ckpt.get("provenance", {}), ckpt.get("model_conf", {})
@@ -394,8 +397,10 @@ Ground truth used in training: no depth maps, ever (photos, cameras, sparse poin
 {terms}
 
 """
-    if eval_md is not None and Path(eval_md).exists():
-        text += Path(eval_md).read_text()
+    for md in sections or []:
+        if not Path(md).is_file():
+            raise PatchreconError(f"model card section {md} does not exist")
+        text += Path(md).read_text().rstrip("\n") + "\n\n"
     card = weights.parent / "MODEL_CARD.md"
     card.write_text(text)
     return card
@@ -419,7 +424,8 @@ def main(argv: list[str] | None = None) -> int:
                    "(its views are that many samples of an epoch: real photos weighted up)")
     p.add_argument("--export-only", action="store_true")
     p.add_argument("--no-export", action="store_true")
-    p.add_argument("--card", type=Path, default=None, help="write MODEL_CARD.md with this eval.md")
+    p.add_argument("--card", type=Path, nargs="+", default=None, metavar="MD",
+                   help="write MODEL_CARD.md with these markdown sections (evaluation, ablation) after it")
     p.add_argument("--data", type=Path, default=None, help="training scenes folder (default OUT/data; "
                    "share one between runs of an ablation)")
     p.add_argument("--textures", type=Path, default=None, help="a folder of photos: add the "
@@ -472,7 +478,12 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_export:
         export(args.out)
     if args.card is not None or args.export_only:
-        write_card(DEFAULT_OUT, args.card)
+        from patchrecon.errors import PatchreconError
+
+        try:
+            write_card(DEFAULT_OUT, args.card)
+        except PatchreconError as e:
+            sys.exit(f"pretrain: {e}")
     return 0
 
 

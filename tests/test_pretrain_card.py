@@ -66,3 +66,22 @@ def test_a_soup_averages_the_runs_and_names_its_ingredients(tmp_path: Path) -> N
     other = _run(tmp_path, "c", 200, 5.0, ["train.height=128"])  # from random init: not a fine-tune of base
     with pytest.raises(PatchreconError, match="one start"):
         pretrain.soup([runs[0], other.parent.parent], tmp_path / "bad", "x")
+
+
+def test_the_card_appends_its_sections_in_order_and_refuses_a_missing_one(tmp_path: Path) -> None:
+    import pytest
+
+    from patchrecon.errors import PatchreconError
+
+    weights = tmp_path / "w" / "default.pt"
+    weights.parent.mkdir()
+    torch.save({"model": {"a": torch.zeros(3, 4)}, "model_conf": {"backbone": "casmvsnet"},
+                "provenance": {"command": "pretrain.py --out x", "step": 5}}, weights)
+    held, abl = tmp_path / "heldout.md", tmp_path / "ablation.md"
+    held.write_text("## Held-out\n\n| a |\n")
+    abl.write_text("## Ablation\n\n| b |\n")
+    text = pretrain.write_card(weights, [held, abl]).read_text()
+    assert "| parameters | 12 (" in text and "`pretrain.py --out x`" in text
+    assert text.index("## Held-out") < text.index("## Ablation")
+    with pytest.raises(PatchreconError, match="missing.md does not exist"):
+        pretrain.write_card(weights, [held, tmp_path / "missing.md"])
