@@ -629,6 +629,11 @@ class MeshConfig:
     """Fewer fused points than this is an error (nothing to mesh)."""
     max_points: int = 3_000_000
     """Larger clouds are subsampled (deterministically) to this many points before Poisson."""
+    threads: int = 1
+    """Threads of the Poisson solve (−1: all). One by default: Open3D's multi-threaded Poisson crashes
+    the process now and then (a race reported in Open3D #6828 and PoissonRecon #298; a full `make
+    test` here died once in five runs inside the mesh tests) and its result differs from call to call
+    (Open3D #2117); with one thread the same cloud gives the same mesh."""
 
 
 @dataclass

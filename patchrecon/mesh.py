@@ -77,10 +77,12 @@ def ensure_normals(pcd, centers: np.ndarray | None = None) -> bool:
     return True
 
 
-def poisson_mesh(pcd, depth: int = 9, density_quantile: float = 0.05):
-    """Screened Poisson mesh of an oriented cloud, low-density vertices trimmed → TriangleMesh."""
+def poisson_mesh(pcd, depth: int = 9, density_quantile: float = 0.05, threads: int = 1):
+    """Screened Poisson mesh of an oriented cloud, low-density vertices trimmed → TriangleMesh
+    (``threads``: ``MeshConfig.threads``)."""
     o3d = _o3d()
-    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth)
+    mesh, densities = o3d.geometry.TriangleMesh.create_from_point_cloud_poisson(pcd, depth=depth,
+                                                                                n_threads=threads)
     densities = np.asarray(densities)
     if density_quantile > 0 and len(densities):
         mesh.remove_vertices_by_mask(densities < np.quantile(densities, density_quantile))
@@ -139,7 +141,7 @@ def build_mesh(pcd, conf: MeshConfig, centers: np.ndarray | None = None, cameras
     ``cameras``: scene Views for the view-volume crop (``min_views``); none: no such crop."""
     if ensure_normals(pcd, centers):
         logger.warning("the cloud has no normals: estimated them (30 neighbours) for Poisson")
-    mesh = poisson_mesh(pcd, conf.depth, conf.density_quantile)
+    mesh = poisson_mesh(pcd, conf.depth, conf.density_quantile, conf.threads)
     points = np.asarray(pcd.points)
     if conf.trim_distance > 0 and len(points) > 1:
         mesh = trim_far_vertices(mesh, points, conf.trim_distance * point_spacing(points))

@@ -104,3 +104,14 @@ def test_distance_trimming_and_view_crop_remove_the_skirt(tmp_path):
     seen = mesh.build_mesh(o3d.geometry.PointCloud(pcd), conf, cameras=[cam])
     v = np.asarray(seen.vertices)
     assert len(v) < 0.8 * len(trimmed.vertices) and (mesh.views_seeing(v, [cam]) == 1).all()
+
+
+def test_single_threaded_poisson_gives_the_same_mesh_every_call():
+    p = _sphere(4000, seed=3)
+    pcd = o3d.geometry.PointCloud(o3d.utility.Vector3dVector(p))
+    pcd.normals = o3d.utility.Vector3dVector(p)
+    assert MeshConfig().threads == 1
+    meshes = [np.asarray(mesh.poisson_mesh(pcd, 7, 0.05, threads=1).vertices) for _ in range(3)]
+    assert len(meshes[0]) > 1000
+    assert all(m.shape == meshes[0].shape and np.array_equal(m, meshes[0]) for m in meshes[1:])
+    assert np.abs(np.linalg.norm(meshes[0], axis=1) - 1).max() < 0.05  # and it is still the sphere
