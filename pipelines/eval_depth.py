@@ -140,12 +140,13 @@ def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path
 KEYS = ("within1", "within1_total", "weak_within1", "abs_rel", "conf_auc", "above_precision", "f2")
 
 
-def table(results: dict[str, dict]) -> str:
-    """Markdown: one row per (weights, preset), means over seeds, and an 'all' row per weights."""
+def table(results: dict[str, dict], brief: bool = False) -> str:
+    """Markdown: one row per (weights, preset), means over seeds, and an 'all' row per weights
+    (``brief``: the 'all' rows alone, as a model card shows them)."""
     lines = ["| weights | preset | scenes | " + " | ".join(KEYS) + " |", "|---" * (len(KEYS) + 3) + "|"]
     for name, per_scene in results.items():
         presets = sorted({r["preset"] for r in per_scene.values()})
-        for preset in [*presets, "all"]:
+        for preset in ["all"] if brief else [*presets, "all"]:
             rows = [r for r in per_scene.values() if preset in ("all", r["preset"])]
             cells = []
             for k in KEYS:
@@ -202,6 +203,8 @@ def main(argv: list[str] | None = None) -> int:
                    help="views/depth/fusion config override for every checkpoint (repeatable)")
     p.add_argument("--chain", action="store_true", help="paired differences of each checkpoint to the one "
                    "before it (default: to the first)")
+    p.add_argument("--brief", action="store_true", help="the table's means over all scenes only, no row "
+                   "per preset (the paired differences are over the scenes either way)")
     args = p.parse_args(argv)
     setup_logging(False)
     clash = set(args.seeds) & set(TRAIN_SEEDS)
@@ -220,7 +223,7 @@ def main(argv: list[str] | None = None) -> int:
     names = [i.partition("=")[0] for i in args.weights]
     asked = {ws.name for _, ws in scenes}
     asked_results = {n: {k: r for k, r in results[n].items() if k in asked} for n in names}
-    md = table(asked_results)
+    md = table(asked_results, args.brief)
     if len(names) > 1:
         base = None if args.chain else names[0]
         md += "\n\nPaired differences over the scenes:\n\n" + gains(asked_results, base)

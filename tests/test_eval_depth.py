@@ -44,3 +44,14 @@ def test_chained_gains_compare_each_step_with_the_one_before() -> None:
     assert set(rows) == {"new", "sup"}
     assert rows["new"][1] == "old" and rows["new"][2] == "+0.0400 ± 0.0100; 2/2"  # 0.05, 0.03
     assert rows["sup"][1] == "new" and rows["sup"][2] == "+0.0150 ± 0.0050; 2/2"  # 0.01, 0.02 (not vs old)
+
+
+def test_the_brief_table_keeps_only_the_means_over_all_scenes() -> None:
+    res = {"a": {"ws_rich_1": {"preset": "rich", "within1": 0.6, "f2": 0.5},
+                 "ws_weak_1": {"preset": "weak", "within1": 0.2, "f2": float("nan")}}}
+    full = [line for line in eval_depth.table(res).splitlines() if line.startswith("| a |")]
+    brief = [line for line in eval_depth.table(res, brief=True).splitlines() if line.startswith("| a |")]
+    assert [line.split("|")[2].strip() for line in full] == ["rich", "weak", "all"]
+    assert brief == [full[-1]]
+    cells = [c.strip() for c in brief[0].strip("|").split("|")]
+    assert cells[1:4] == ["all", "2", "0.4000"] and cells[-1] == "0.5000"  # NaN F@2 left out of the mean
