@@ -211,12 +211,15 @@ def export(run: Path, target: Path = DEFAULT_OUT) -> Path:
     return target
 
 
-def soup(runs: list[Path], out: Path, command: str) -> Path:
+def soup(runs: list[Path], out: Path, command: str, start_share: float = 0.0) -> Path:
     """The mean of several runs' last weights (a model soup: fine-tunes of one start averaged, as in
     Wortsman et al. 2022) written as the run OUT (OUT/checkpoints/last.pt, OUT/pretrain.json), so it is
     exported and carded like any run. The runs must start from the same weights and have the same
     parameters; each one's provenance is kept as an ``ingredient``. Its step and wall time are the
-    ingredients' sums (the training it took)."""
+    ingredients' sums (the training it took).
+
+    ``start_share`` > 0 interpolates towards the start (WiSE-FT, Wortsman et al. 2022): share · start +
+    (1 − share) · mean of the runs; one run is then enough."""
     import torch
 
     from patchrecon.errors import PatchreconError
@@ -227,15 +230,23 @@ def soup(runs: list[Path], out: Path, command: str) -> Path:
     ckpts = [torch.load(r / "checkpoints" / "last.pt", map_location="cpu", weights_only=False) for r in runs]
     provs = [provenance(r, c) for r, c in zip(runs, ckpts, strict=True)]
     starts = {init_of(q) for q in provs}
-    if len(runs) < 2 or len(starts) != 1 or "" in starts:
-        raise PatchreconError(f"--soup needs two or more runs fine-tuned from one start (starts: "
-                              f"{sorted(starts)})")
-    keys = set(ckpts[0]["model"])
-    if any(set(c["model"]) != keys or any(c["model"][k].shape != ckpts[0]["model"][k].shape for k in keys)
-           for c in ckpts):
+    if len(runs) < (1 if start_share > 0 else 2) or len(starts) != 1 or "" in starts:
+        raise PatchreconError(f"--soup needs two or more runs fine-tuned from one start, or one with "
+                              f"--start-share (starts: {sorted(starts)})")
+    if not 0 <= start_share < 1:
+        raise PatchreconError(f"--start-share must be in [0, 1), not {start_share}")
+    models = [c["model"] for c in ckpts]
+    if start_share > 0:
+        start = Path(starts.pop())
+        if not start.is_file():
+            raise PatchreconError(f"--start-share: the runs' start {start} does not exist")
+        models.append(torch.load(start, map_location="cpu", weights_only=False)["model"])
+    keys = set(models[0])
+    if any(set(m) != keys or any(m[k].shape != models[0][k].shape for k in keys) for m in models):
         raise PatchreconError("--soup: the runs' networks have different parameters")
-    mean = {k: (sum(c["model"][k].float() for c in ckpts) / len(ckpts)) if v.is_floating_point() else v
-            for k, v in ckpts[0]["model"].items()}
+    share = [(1 - start_share) / len(ckpts)] * len(ckpts) + ([start_share] if start_share > 0 else [])
+    mean = {k: sum(w * m[k].float() for w, m in zip(share, models, strict=True)) if v.is_floating_point()
+            else v for k, v in models[0].items()}
     merged = {**{k: ckpts[0][k] for k in EXPORTED if k in ckpts[0]}, "model": mean,
               "step": sum(int(c.get("step", 0)) for c in ckpts),
               "elapsed_s": sum(float(c.get("elapsed_s", 0.0)) for c in ckpts)}
@@ -245,7 +256,7 @@ def soup(runs: list[Path], out: Path, command: str) -> Path:
     record = {"command": command, "train_set": first.get("train_set", []), "teacher": first.get("teacher"),
               "data": list(dict.fromkeys(d for q in provs for d in q.get("data", []))),
               "real_repeat": first.get("real_repeat", 1), "machine": first.get("machine"),
-              "parent": first.get("parent", {}),
+              "parent": first.get("parent", {}), "start_share": start_share,
               "ingredients": [{k: v for k, v in q.items() if k != "parent"} for q in provs]}
     (out / "pretrain.json").write_text(json.dumps(record, indent=2))
     logger.info(f"soup of {len(runs)} runs → {out / 'checkpoints' / 'last.pt'}")
@@ -347,9 +358,12 @@ def recipe_note(prov: dict) -> str:
     teacher = prov.get("teacher") or "none"
     total = sum(g.get("elapsed_s", 0) for g in lineage(prov)) / 60
     if prov.get("ingredients"):
-        return (f"The mean of the weights of {len(prov['ingredients'])} runs fine-tuned from "
-                f"`{Path(init).name}` (a model soup), each on the pseudo-labels of teacher "
-                f"`{Path(teacher).name}`:\n\n"
+        n, share = len(prov["ingredients"]), prov.get("start_share", 0.0)
+        what = (f"The mean of the weights of {n} runs fine-tuned from `{Path(init).name}` (a model soup)"
+                if not share else
+                f"{share:g} × the weights of its start `{Path(init).name}` + {1 - share:g} × the mean of "
+                f"{n} run{'s' if n > 1 else ''} fine-tuned from it (WiSE-FT, Wortsman et al. 2022)")
+        return (f"{what}, each on the pseudo-labels of teacher `{Path(teacher).name}`:\n\n"
                 f"{ingredients_table(prov)}\n\nLineage ({total:.0f} min of training in all):\n\n"
                 f"{lineage_table(prov)}\n\n{BASE_NOTE}")
     return (f"Fine-tuned from `{Path(init).name}`, pseudo-labels of teacher `{Path(teacher).name}` on every "
@@ -440,6 +454,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--soup", type=Path, nargs="+", default=None, metavar="RUN",
                    help="OUT becomes the mean of these runs' weights (fine-tunes of one start), then "
                    "exported")
+    p.add_argument("--start-share", type=float, default=0.0, help="with --soup: this share of the runs' "
+                   "start weights in the mean (WiSE-FT; one run is then enough)")
     args = p.parse_args(argv)
     setup_logging(False)
     command = " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])])
@@ -447,7 +463,7 @@ def main(argv: list[str] | None = None) -> int:
         from patchrecon.errors import PatchreconError
 
         try:
-            soup(args.soup, args.out, command)
+            soup(args.soup, args.out, command, args.start_share)
         except PatchreconError as e:
             sys.exit(f"pretrain: {e}")
     elif not args.export_only:

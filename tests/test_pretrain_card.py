@@ -85,3 +85,27 @@ def test_the_card_appends_its_sections_in_order_and_refuses_a_missing_one(tmp_pa
     assert text.index("## Held-out") < text.index("## Ablation")
     with pytest.raises(PatchreconError, match="missing.md does not exist"):
         pretrain.write_card(weights, [held, tmp_path / "missing.md"])
+
+
+def test_a_start_share_interpolates_the_fine_tune_towards_its_start(tmp_path: Path) -> None:
+    import pytest
+
+    from patchrecon.errors import PatchreconError
+
+    base = _run(tmp_path, "base", 2790, 72.0, ["train.height=128"])
+    torch.save({"step": 2790, "model": {"w": torch.zeros(2, 2), "n": torch.tensor(3)}}, base)
+    _run(tmp_path, "ft", 200, 8.0, ["train.height=128", f"train.init_weights={base}"], teacher=str(base))
+    ckpt = torch.load(tmp_path / "ft" / "checkpoints" / "last.pt", weights_only=False)
+    ckpt["model"] = {"w": torch.full((2, 2), 4.0), "n": torch.tensor(7)}
+    torch.save(ckpt, tmp_path / "ft" / "checkpoints" / "last.pt")
+    out = pretrain.soup([tmp_path / "ft"], tmp_path / "wise", "pretrain.py --soup ft --start-share 0.25",
+                        start_share=0.25)
+    merged = torch.load(out, weights_only=False)
+    assert torch.allclose(merged["model"]["w"], torch.full((2, 2), 3.0))  # 0.25 · 0 + 0.75 · 4
+    assert int(merged["model"]["n"]) == 7 and merged["step"] == 200  # integers: the fine-tune's
+    note = pretrain.recipe_note(pretrain.provenance_of(out))
+    assert "0.25 × the weights of its start `last.pt` + 0.75 × the mean of 1 run" in note
+    with pytest.raises(PatchreconError, match="two or more runs"):
+        pretrain.soup([tmp_path / "ft"], tmp_path / "bad", "x")  # one run without a start share
+    with pytest.raises(PatchreconError, match=r"in \[0, 1\)"):
+        pretrain.soup([tmp_path / "ft"], tmp_path / "bad", "x", start_share=1.0)
