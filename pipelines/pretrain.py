@@ -259,7 +259,7 @@ def soup(runs: list[Path], out: Path, command: str, start_share: float = 0.0) ->
               "parent": first.get("parent", {}), "start_share": start_share,
               "ingredients": [{k: v for k, v in q.items() if k != "parent"} for q in provs]}
     (out / "pretrain.json").write_text(json.dumps(record, indent=2))
-    logger.info(f"soup of {len(runs)} runs → {out / 'checkpoints' / 'last.pt'}")
+    logger.info(f"soup of {len(runs)} run(s) → {out / 'checkpoints' / 'last.pt'}")
     return out / "checkpoints" / "last.pt"
 
 
@@ -381,7 +381,10 @@ def write_card(weights: Path, sections: list[Path] | None = None) -> Path:
     ckpt = torch.load(weights, map_location="cpu", weights_only=False)
     prov, mc = ckpt.get("provenance", {}), ckpt.get("model_conf", {})
     params = sum(v.numel() for v in ckpt["model"].values())
-    terms = "\n".join(f"| {k} | {v} |" for k, v in prov.get("last_terms", {}).items()
+    last, of = prov.get("last_terms") or {}, ""
+    if not last and prov.get("ingredients"):  # a soup trains nothing itself: its first run's terms
+        last, of = prov["ingredients"][0].get("last_terms") or {}, " of the soup's first ingredient"
+    terms = "\n".join(f"| {k} | {v} |" for k, v in last.items()
                       if "/" not in k and k != "total") or "| – | – |"
     text = f"""# patchrecon default checkpoint
 
@@ -398,13 +401,13 @@ Produced by `pipelines/pretrain.py` in this repository (never edited by hand); l
 | wall time | {prov.get("elapsed_s", 0) / 60:.1f} min |
 | machine | {prov.get("machine", "?")} |
 | data | {", ".join(prov.get("data", []))} |
-| final total loss (mean of last 50 steps) | {prov.get("last_terms", {}).get("total")} |
+| final total loss{of} (mean of last 50 steps) | {last.get("total")} |
 
 Ground truth used in training: no depth maps, ever (photos, cameras, sparse points).
 
 {recipe_note(prov)}
 
-## Final loss terms (mean of the last 50 logged steps, μ-weighted sums over stages)
+## Final loss terms{of} (mean of the last 50 logged steps, μ-weighted sums over stages)
 
 | term | value |
 |---|---|

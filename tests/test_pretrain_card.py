@@ -98,6 +98,7 @@ def test_a_start_share_interpolates_the_fine_tune_towards_its_start(tmp_path: Pa
     ckpt = torch.load(tmp_path / "ft" / "checkpoints" / "last.pt", weights_only=False)
     ckpt["model"] = {"w": torch.full((2, 2), 4.0), "n": torch.tensor(7)}
     torch.save(ckpt, tmp_path / "ft" / "checkpoints" / "last.pt")
+    (tmp_path / "ft" / "train_log.csv").write_text("step,pseudo,total\n1,0.5,2.0\n2,0.25,1.0\n")
     out = pretrain.soup([tmp_path / "ft"], tmp_path / "wise", "pretrain.py --soup ft --start-share 0.25",
                         start_share=0.25)
     merged = torch.load(out, weights_only=False)
@@ -105,6 +106,10 @@ def test_a_start_share_interpolates_the_fine_tune_towards_its_start(tmp_path: Pa
     assert int(merged["model"]["n"]) == 7 and merged["step"] == 200  # integers: the fine-tune's
     note = pretrain.recipe_note(pretrain.provenance_of(out))
     assert "0.25 × the weights of its start `last.pt` + 0.75 × the mean of 1 run" in note
+    exported = pretrain.export(tmp_path / "wise", tmp_path / "card" / "default.pt")
+    card = pretrain.write_card(exported).read_text()  # the soup trained nothing: its ingredient's terms
+    assert "| final total loss of the soup's first ingredient (mean of last 50 steps) | 1.5 |" in card
+    assert "| pseudo | 0.375 |" in card
     with pytest.raises(PatchreconError, match="two or more runs"):
         pretrain.soup([tmp_path / "ft"], tmp_path / "bad", "x")  # one run without a start share
     with pytest.raises(PatchreconError, match=r"in \[0, 1\)"):
