@@ -6,6 +6,8 @@ synthetic scenes of every preset plus the real scenes of ../shared/data, then ex
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --minutes 9 --device cuda
     .venv/bin/python pipelines/pretrain.py --out runs/r1 --init default --teacher default --finetune \
         --set train.max_steps=200 --no-export                 # a pseudo-label round (teacher → student)
+    .venv/bin/python pipelines/pretrain.py --out runs/w50 --soup runs/r1 --start-share 0.5
+                                  # halfway back to the round's start (WiSE-FT), exported: the default
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --export-only            # copy weights
     .venv/bin/python pipelines/pretrain.py --out runs/pretrain --export-only --no-export \
         --card runs/card/heldout.md runs/card/ablation.md                              # card only
@@ -28,6 +30,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
 from patchrecon.config import PipelineConfig, replace_path, to_dict  # noqa: E402
+from patchrecon.errors import PatchreconError  # noqa: E402
 from patchrecon.log import logger, setup_logging  # noqa: E402
 
 SHARED = REPO.parent / "shared" / "data"
@@ -35,12 +38,14 @@ TRAIN_PRESETS = ("rich", "weak", "lighting", "specular", "noisy", "facade", "fac
 TRAIN_SEEDS = (11, 12)
 EVAL_SEEDS = (901, 902)
 """Seeds of the held-out evaluation scenes of eval_default.py: never used for training. The
-fine-tuning rounds were selected on seed 931 and reported on seed 932 (pipelines/eval_depth.py)."""
+fine-tuning rounds were selected on seed 931 and reported on seed 932 (pipelines/eval_depth.py);
+stop 23's, the shipped one, was selected on 931 and 932 and reported on 991."""
 FINETUNE = ["train.lr=0.00025", "loss.w_smooth=0.1", "loss.smooth_norm=mean", "selfsup.pseudo_complete=true"]
 """A pseudo-label round on top of trained weights (``--init W --teacher W --finetune``, 200 steps).
-Measured (not shipped): from the default checkpoint, on held-out synthetic scenes (8 presets, 8 views
-320×240; selection seed 931 → report seed 932) depth within 1 % 0.468 → 0.484 (round 1) → 0.487
-(round 2) [932: 0.472 → 0.485 → 0.489], weak pixels 0.162 → 0.177 → 0.183, F@2 0.295 → 0.310 →
+First measured (not shipped; the shipped round is stop 23's, below): from the default checkpoint,
+on held-out synthetic scenes (8 presets, 8 views 320×240; selection seed 931 → report seed 932)
+depth within 1 % 0.468 → 0.484 (round 1) → 0.487 (round 2) [932: 0.472 → 0.485 → 0.489], weak
+pixels 0.162 → 0.177 → 0.183, F@2 0.295 → 0.310 →
 0.316; ablation on 931 (200 steps each): same objective 0.470, + pseudo-labels 0.483, + smoothness
 (λ4 0.1, depth / its mean; no collapse from trained weights) 0.476, both 0.484. But on the real
 scenes, whose photos are in the training set, the share of SfM observations the depth maps meet
@@ -241,8 +246,6 @@ def soup(runs: list[Path], out: Path, command: str, start_share: float = 0.0) ->
     (1 − share) · mean of the runs; one run is then enough."""
     import torch
 
-    from patchrecon.errors import PatchreconError
-
     missing = [str(r) for r in runs if not (r / "checkpoints" / "last.pt").is_file()]
     if missing:
         raise PatchreconError(f"--soup: no checkpoints/last.pt in {', '.join(missing)}")
@@ -259,6 +262,9 @@ def soup(runs: list[Path], out: Path, command: str, start_share: float = 0.0) ->
         start = Path(starts.pop())
         if not start.is_file():
             raise PatchreconError(f"--start-share: the runs' start {start} does not exist")
+        if not same_generation(provenance_of(start), provs[0].get("parent") or {}):
+            raise PatchreconError(f"--start-share: {start} is no longer the weights the runs started "
+                                  f"from (replaced since, e.g. by an export)")
         models.append(torch.load(start, map_location="cpu", weights_only=False)["model"])
     keys = set(models[0])
     if any(set(m) != keys or any(m[k].shape != models[0][k].shape for k in keys) for m in models):
@@ -280,6 +286,11 @@ def soup(runs: list[Path], out: Path, command: str, start_share: float = 0.0) ->
     (out / "pretrain.json").write_text(json.dumps(record, indent=2))
     logger.info(f"soup of {len(runs)} run(s) → {out / 'checkpoints' / 'last.pt'}")
     return out / "checkpoints" / "last.pt"
+
+
+def same_generation(a: dict, b: dict) -> bool:
+    """Whether two provenances name the same weights (their command, steps and wall time)."""
+    return all(a.get(k) == b.get(k) for k in ("command", "step", "elapsed_s"))
 
 
 def provenance(run: Path, ckpt: dict) -> dict:
@@ -395,8 +406,6 @@ def write_card(weights: Path, sections: list[Path] | None = None) -> Path:
     ``sections`` in order (the evaluation tables, the ablation); a missing file stops with one line."""
     import torch
 
-    from patchrecon.errors import PatchreconError
-
     ckpt = torch.load(weights, map_location="cpu", weights_only=False)
     prov, mc = ckpt.get("provenance", {}), ckpt.get("model_conf", {})
     params = sum(v.numel() for v in ckpt["model"].values())
@@ -482,8 +491,6 @@ def main(argv: list[str] | None = None) -> int:
     setup_logging(False)
     command = " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])])
     if args.soup:
-        from patchrecon.errors import PatchreconError
-
         try:
             soup(args.soup, args.out, command, args.start_share)
         except PatchreconError as e:
@@ -516,8 +523,6 @@ def main(argv: list[str] | None = None) -> int:
     if not args.no_export:
         export(args.out)
     if args.card is not None or args.export_only:
-        from patchrecon.errors import PatchreconError
-
         try:
             write_card(DEFAULT_OUT, args.card)
         except PatchreconError as e:

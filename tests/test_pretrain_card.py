@@ -94,7 +94,8 @@ def test_a_start_share_interpolates_the_fine_tune_towards_its_start(tmp_path: Pa
 
     base = _run(tmp_path, "base", 2790, 72.0, ["train.height=128"])
     torch.save({"step": 2790, "model": {"w": torch.zeros(2, 2), "n": torch.tensor(3)}}, base)
-    _run(tmp_path, "ft", 200, 8.0, ["train.height=128", f"train.init_weights={base}"], teacher=str(base))
+    _run(tmp_path, "ft", 200, 8.0, ["train.height=128", f"train.init_weights={base}"], teacher=str(base),
+         parent=pretrain.provenance_of(base))  # as a real run records its start when it begins
     ckpt = torch.load(tmp_path / "ft" / "checkpoints" / "last.pt", weights_only=False)
     ckpt["model"] = {"w": torch.full((2, 2), 4.0), "n": torch.tensor(7)}
     torch.save(ckpt, tmp_path / "ft" / "checkpoints" / "last.pt")
@@ -114,3 +115,6 @@ def test_a_start_share_interpolates_the_fine_tune_towards_its_start(tmp_path: Pa
         pretrain.soup([tmp_path / "ft"], tmp_path / "bad", "x")  # one run without a start share
     with pytest.raises(PatchreconError, match=r"in \[0, 1\)"):
         pretrain.soup([tmp_path / "ft"], tmp_path / "bad", "x", start_share=1.0)
+    torch.save({"step": 1, "model": {"w": torch.ones(2, 2), "n": torch.tensor(3)}}, base)  # start replaced
+    with pytest.raises(PatchreconError, match="no longer the weights the runs started from"):
+        pretrain.soup([tmp_path / "ft"], tmp_path / "bad", "x", start_share=0.25)
