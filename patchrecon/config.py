@@ -8,6 +8,7 @@ Stage modules take their own section (``conf.sfm``, ``conf.fusion``...). Overrid
 from __future__ import annotations
 
 import dataclasses
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -727,6 +728,7 @@ def _dataclass_of(ftype: Any) -> type | None:
 
 
 _SCALARS = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
+_NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
 
 
 def _coerce(v: Any, f: dataclasses.Field, owner: str = "") -> Any:
@@ -741,6 +743,8 @@ def _coerce(v: Any, f: dataclasses.Field, owner: str = "") -> Any:
         return tuple(values) if ftype.startswith("tuple") else values
     if ftype == "str" and isinstance(v, (int, float)) and not isinstance(v, bool):
         return str(v)  # (--set values are parsed as YAML: sfm.camera_model=... stays text, 42 → '42')
+    if ftype == "float" and isinstance(v, str) and _NUMBER.fullmatch(v.strip()):
+        return float(v)  # (YAML 1.1 reads 5e-5 and 1e3, without a '.', as text)
     if ftype in _SCALARS:
         if not _fits(v, ftype):
             raise PatchreconError(f"config key '{f.name}' of {owner} must be {ftype}, got {_show(v)}")

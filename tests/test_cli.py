@@ -27,3 +27,13 @@ def test_set_overrides_and_bad_keys():
         build_config("default", None, ["fusion.nope=1"])
     with pytest.raises(PatchreconError, match="key=value"):
         build_config("default", None, ["fusion.conf_threshold"])
+
+
+def test_set_reads_exponents_without_a_point_as_floats():
+    """YAML 1.1 reads 5e-5 (no '.') as text; a float field takes it as the number it spells."""
+    conf = build_config("default", None, ["selfsup.lr=5e-5", "train.lr=1E3", "fusion.conf_threshold=-.5e-1"])
+    assert (conf.selfsup.lr, conf.train.lr, conf.fusion.conf_threshold) == (5e-5, 1000.0, -0.05)
+    with pytest.raises(PatchreconError, match="must be float"):
+        build_config("default", None, ["selfsup.lr=5e-5x"])
+    with pytest.raises(PatchreconError, match="must be int"):
+        build_config("default", None, ["selfsup.steps=5e1"])
