@@ -268,6 +268,11 @@ class SelfSupConfig:
     """Views (evenly spread, centred crops) whose mean loss is reported before and after adapting."""
     checkpoint_every: int = 25
     """Steps between progress checkpoints, so an interrupted adaptation continues where it stopped."""
+    objective: str = "checkpoint"
+    """The loss adaptation minimises: 'checkpoint' (the ``loss`` section the start checkpoint was trained
+    with, recorded in it; the ``loss`` fields set away from their defaults, e.g. by --set, are kept) or
+    'config' (``loss`` as configured). A random start, or a checkpoint without a recorded objective,
+    uses ``loss`` as configured either way."""
     pseudo_rounds: int = 0
     """Pseudo-label self-training rounds (0: photometric objective only). Round 1: the start network's
     depth → pseudo-labels (``patchrecon.pseudo``) → adaptation with ``loss.w_pseudo``; round r + 1
@@ -305,17 +310,25 @@ class SelfSupConfig:
     """With ``auto_size``: fewer steps fit in the budget → no adaptation (one line says so; summary.json
     records why). The measured gains (see ``pseudo_rounds``) took 40 steps."""
     validate: bool = False
-    """Every ``val_every`` steps, the share of the pixels of ``val_views`` small views that
-    ``val_min_views`` sources confirm (fusion's consistency test, ``selfsup_validation``); stop after
-    ``val_patience`` checks without gain and keep the best weights; no gain at the first check → the
-    start weights are kept. `run` turns it on with ``auto_size``. Local runs only."""
+    """Every ``val_every`` steps, the share of the pixels of ``val_views`` views that ``val_min_views``
+    sources confirm (fusion's consistency test, ``selfsup_validation``); stop after ``val_patience``
+    checks without gain and keep the best weights; no gain at the first check → the start weights are
+    kept. `run` turns it on with ``auto_size``. Local runs only."""
     val_every: int = 0
-    """Steps between validations (0: about 4 checks over the steps)."""
-    val_views: int = 2
+    """Steps between validations (0: one check, after the last step: keep the adaptation or not)."""
+    val_views: int = 3
     """Validation views (evenly spread) whose confirmed share is measured, each with 3 sources."""
-    val_image_size: int = 160
-    """Longest side of the validation depth maps (small: a check of 2 views, 8 depth maps with their
-    sources, costs 3.4 s here, under one 128×160 step)."""
+    val_image_size: int = 0
+    """Longest side of the validation depth maps (0: the depth stage's, ``depth.max_image_size``).
+    Smaller maps do not judge the depth the run delivers: held-out seed 931, 8 presets, a 40-step
+    adaptation with a pseudo-label round, the completed validation at 160 px rose on all 8 scenes (+0.006
+    … +0.023) where the GT share within 1 % fell on 5; at the depth's 320 px it rose on the 3 scenes
+    whose depth gained most (+0.001 … +0.082) and by < 0.005 or fell on the others."""
+    val_complete: bool = True
+    """Validate the depth the depth stage delivers: the validation maps go through its planes pass and
+    refinement (``depth.planes``, ``depth.refine``) before fusion's test. The network's raw maps do not
+    predict it (seed 931 as above, 160 px: the check fell on the scene whose depth gained +0.082 and
+    rose by +0.068 on one that lost 0.004)."""
     val_min_views: int = 2
     """Agreeing sources (N2, fusion's ``fixed`` rule) that confirm a validation pixel."""
     val_patience: int = 2

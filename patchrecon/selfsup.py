@@ -2,8 +2,11 @@
 
 The stage ``main(conf, ws, overwrite)``, built on the trainer of ``train.py``. Start from
 ``SelfSupConfig.weights`` ('default' = the shipped checkpoint, 'none', or a path), run at most
-``steps`` Adam steps / ``max_minutes`` on random crops of the workspace's views with the same
-unsupervised objective as training, and write ``WS/checkpoints/adapted.pt``.
+``steps`` Adam steps / ``max_minutes`` on random crops of the workspace's views with the unsupervised
+objective of training, and write ``WS/checkpoints/adapted.pt``. Which objective: with
+``objective='checkpoint'`` (the default) the one the start checkpoint was trained with (its recorded
+``loss`` section; ``loss`` fields set away from their defaults are kept), so adaptation goes on
+minimising what the network learnt to minimise (``checkpoint_objective``).
 
 Pseudo-label self-training (``pseudo_rounds`` = R > 0): the steps are split into R rounds; each
 round first labels the scene with the network as it is (``pseudo.make_labels``: fusion-confirmed
@@ -41,7 +44,7 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from .config import ExecutorConfig, ModelConfig, PipelineConfig, dump_yaml, from_dict, to_dict
+from .config import ExecutorConfig, LossConfig, ModelConfig, PipelineConfig, dump_yaml, from_dict, to_dict
 from .data import MVSDataset, read_workspace
 from .errors import PatchreconError
 from .executor import SOLO, Executor, Group, open_executor
@@ -101,7 +104,32 @@ def _trainer(conf: PipelineConfig, ws: Workspace) -> tuple[Trainer, str]:
     w = load_weights(conf.selfsup.weights, conf.model, ws.checkpoints)
     conf.model = w.model_conf
     conf.notes += [w.note] if w.note and w.note not in conf.notes else []
+    if conf.selfsup.objective == "checkpoint":
+        conf.loss = checkpoint_objective(conf.loss, w.source)
+    elif conf.selfsup.objective != "config":
+        raise PatchreconError("selfsup.objective must be 'checkpoint' or 'config', "
+                              f"got '{conf.selfsup.objective}'")
     return make_trainer(conf, w.model, conf.selfsup.lr), w.source
+
+
+def checkpoint_objective(loss: LossConfig, source: str) -> LossConfig:
+    """``loss`` with every field still at its default replaced by the start checkpoint's training value
+    (its recorded ``config.loss``); ``loss`` as it is for a random start or a checkpoint without one."""
+    from .models.registry import read_checkpoint
+
+    path = Path(source)
+    if not path.is_file():
+        return loss
+    recorded = (read_checkpoint(path).get("config") or {}).get("loss")
+    if not isinstance(recorded, dict):
+        return loss
+    default, mine = to_dict(LossConfig()), to_dict(loss)
+    merged = {k: recorded[k] if k in recorded and v == default[k] else v for k, v in mine.items()}
+    changed = {k: merged[k] for k in mine if merged[k] != mine[k]}
+    if changed:
+        logger.info(f"adapting with the objective {path.name} was trained with: "
+                    + ", ".join(f"loss.{k}={v}" for k, v in changed.items()))
+    return from_dict(LossConfig, merged)
 
 
 def _partial(path: Path, source: str) -> dict | None:

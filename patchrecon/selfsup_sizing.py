@@ -29,6 +29,7 @@ import time
 from dataclasses import dataclass
 
 from .config import PipelineConfig, SelfSupConfig
+from .selfsup_validation import VAL_SOURCES
 from .workspace import Workspace
 
 DEPTH_S_PER_MPIX_VIEW = 5.2
@@ -46,8 +47,12 @@ MAX_STEPS = 300
 CROPS = ((256, 320), (224, 288), (192, 256), (160, 224), (128, 160))
 """Crop (height, width) candidates, largest first; the first that fits the images and lets the
 planned steps fit the budget is taken (else the smallest)."""
-CHECKS = 4
-"""Validations over the planned steps when ``val_every`` is 0."""
+COMPLETED_VIEW = 1.5
+"""Seconds of a depth view with the planes pass and the refinement per second of the network's alone
+(a validation check, a completed pseudo-label; 8 views 320×240 here: 9.5–20 s with, 7.5–20 s without)."""
+CHECKS = 1
+"""Validations over the planned steps when ``val_every`` is 0: one, after the last step (keep the
+adaptation or the start weights), since a check is a completed depth pass of its views."""
 
 
 @dataclass
@@ -73,8 +78,8 @@ def check_every(steps: int) -> int:
     """Steps between validations: about ``CHECKS`` over ``steps``, at least 5.
 
     Example:
-        >>> check_every(40), check_every(8), check_every(300)
-        (10, 5, 75)
+        >>> check_every(40), check_every(3), check_every(300)
+        (40, 5, 300)
     """
     return max(5, math.ceil(steps / CHECKS))
 
@@ -84,7 +89,8 @@ def crop_fits(image_hw: tuple[int, int], crop: tuple[int, int]) -> bool:
 
 
 def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, depth_px: int,
-                    n1: int = 5, sources: int = 4, share: float = 1 / 3, min_steps: int = 20) -> Plan:
+                    n1: int = 5, sources: int = 4, share: float = 1 / 3, min_steps: int = 20,
+                    val_views: int = 0, label_passes: int = 0) -> Plan:
     """The rule: ``n_views`` views whose adaptation images are ``image_hw`` (h, w), one depth view
     of ``depth_px`` pixels with ``n1`` views taking ``view_s`` seconds.
 
@@ -92,7 +98,10 @@ def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, dept
     clip(STEPS_PER_VIEW · n_views, min_steps, MAX_STEPS) on the largest crop of ``CROPS`` inside the
     images whose steps fit (step = STEP_COST · view_s · 2(1 + sources) · crop px / (n1 · depth_px),
     plus one validation per ``check_every`` steps at a tenth of a step), else the steps the smallest
-    crop affords; fewer than ``min_steps`` → ``skip``.
+    crop affords; fewer than ``min_steps`` → ``skip``. The budget first pays the fixed passes: the
+    validation's two checks (start weights, last step) of ``val_views`` views and their sources, and
+    ``label_passes`` pseudo-labelling passes over every view, each a completed depth view
+    (``COMPLETED_VIEW`` · ``view_s``).
 
     Example:
         >>> p = size_adaptation(8, (240, 320), 2.0, 320 * 240)
@@ -100,10 +109,14 @@ def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, dept
         (True, 17.8, 5.9)
         >>> p = size_adaptation(100, (480, 640), 8.0, 640 * 480)
         >>> p.skip, p.steps, (p.height, p.width), p.val_every
-        ('', 42, (128, 160), 11)
+        ('', 42, (128, 160), 42)
+        >>> size_adaptation(100, (480, 640), 8.0, 640 * 480, val_views=1).steps  # two checks of 4 views
+        28
     """
     rest = n_views * (view_s + FUSE_S_PER_MPIX * depth_px / 1e6)
     budget = share * rest
+    checked = min(n_views, val_views * (1 + VAL_SOURCES))
+    fixed = COMPLETED_VIEW * view_s * (2 * checked + label_passes * n_views)
     want = min(MAX_STEPS, max(min_steps, STEPS_PER_VIEW * n_views))
     fitting = [c for c in CROPS if crop_fits(image_hw, c)] or [CROPS[-1]]
 
@@ -111,11 +124,13 @@ def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, dept
         train = STEP_COST * view_s * 2 * (1 + sources) * crop[0] * crop[1] / (n1 * max(depth_px, 1))
         return train * 1.1  # + one validation (~a tenth of a step) per check_every steps, rounded up
 
-    crop = next((c for c in fitting if want * step_s(c) <= budget), fitting[-1])
-    steps = min(want, int(budget // step_s(crop)))
+    left = max(budget - fixed, 0.0)
+    crop = next((c for c in fitting if want * step_s(c) <= left), fitting[-1])
+    steps = min(want, int(left // step_s(crop)))
     plan = Plan(steps, crop[0], crop[1], budget / 60, check_every(steps), rest, budget, step_s(crop))
     if steps < min_steps:
-        plan.skip = (f"{budget:.0f} s (≤ {share:.2g} of the ~{rest:.0f} s of depth + fusion) buys "
+        passes = f" after ~{fixed:.0f} s of validation and labelling" if fixed > 0 else ""
+        plan.skip = (f"{budget:.0f} s (≤ {share:.2g} of the ~{rest:.0f} s of depth + fusion) buys{passes} "
                      f"{steps} steps of ~{step_s(crop):.1f} s, fewer than selfsup.min_steps = {min_steps}")
     return plan
 
@@ -182,7 +197,7 @@ def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time)
     if explicit(sc, "max_minutes"):  # the user's time: share of nothing, all of theirs
         share = 60 * sc.max_minutes / max(n * (view_s + FUSE_S_PER_MPIX * px / 1e6), 1e-9)
     plan = size_adaptation(n, hw, view_s, px, conf.depth.num_views, conf.train.num_sources, share,
-                           sc.min_steps)
+                           sc.min_steps, sc.val_views, max(sc.pseudo_rounds, 0))
     if explicit(sc, "height", "width"):
         plan.height, plan.width = sc.height, sc.width
     plan.val_every, plan.calibrate_s = sc.val_every or plan.val_every, calibrate_s

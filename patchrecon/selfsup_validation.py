@@ -1,15 +1,20 @@
-"""The adaptation's own validation: how much of a few small views fusion's consistency test confirms.
+"""The adaptation's own validation: how much of a few views fusion's consistency test confirms.
 
 ``Validation(conf, ws, scene)`` picks ``selfsup.val_views`` views (evenly spread), each with up to
 ``VAL_SOURCES`` of its sources, and prepares their inputs once at the longest side
-``selfsup.val_image_size``. Calling it with a network gives the share of the validation views'
-pixels that ``selfsup.val_min_views`` sources confirm (``fusion.validated_depth``, fixed N2, the
-depth stage's precision, no confidence threshold: only geometric agreement counts). Measured on the
-weak scene of 8 views 320×240 (2 validation views, 160 px, bf16): the shipped network 0.188, after
-the fixed 24 steps (depth within 1 % 0.2007 → 0.2055) 0.227; one check 3.4 s (8 depth maps: the
-views and their sources), the first 12.6 s (kernel warm-up); in fp32 with 3 views 7.6 s. After 9
-steps of 128×160 (`run --set selfsup.max_minutes=4`) the check fell 0.188 → 0.181 and the
-adaptation was discarded: those weights' depth within 1 % is 0.2004 against the start's 0.2007.
+``selfsup.val_image_size`` (0: the depth stage's size). Calling it with a network gives the share of
+the validation views' pixels that ``selfsup.val_min_views`` sources confirm (``fusion.validated_depth``,
+fixed N2, the depth stage's precision, no confidence threshold: only geometric agreement counts),
+after the depth stage's planes pass and refinement (``selfsup.val_complete``): the check judges the
+depth the run delivers, not the network's raw maps.
+
+Why: held-out seed 931 (8 presets, 8 views 320×240), 40 steps of 128×160 with a pseudo-label round,
+start vs adapted weights, against the change of the GT share within 1 %: the raw maps at 160 px
+(the former check) rose by +0.068 on facade (GT −0.004) and fell by −0.022 on weak (GT +0.082); the
+completed maps at 160 px rose on all 8; the completed maps at the depth's 320 px, 3 views, rose by
+≥ 0.002 (``MIN_GAIN``) on 5 scenes (GT +0.082, +0.025, +0.001, −0.002, −0.001) and by less, or fell,
+on the other 3 (GT −0.004, −0.005, −0.001). Keeping the adaptation only where the check rose gives
++0.013 within 1 % over the 8 scenes (all kept: +0.012), with no scene below −0.002.
 
 ``EarlyStop`` turns the checks into decisions: keep going, stop (no gain in ``patience`` checks),
 or discard (the first check is no better than the start weights).
@@ -62,12 +67,14 @@ class Validation:
         sc = conf.selfsup
         self.ws, self.scene = ws, scene
         dp.fill_sources(scene, max(conf.depth.num_views - 1, VAL_SOURCES))
-        dconf = dataclasses.replace(conf.depth, max_image_size=sc.val_image_size)
+        dconf = dataclasses.replace(conf.depth, max_image_size=sc.val_image_size or conf.depth.max_image_size)
         self.fconf = dataclasses.replace(conf.fusion, min_consistent_views=max(1, sc.val_min_views),
                                          merge=False, conf_threshold=0.0)
         refs = eval_items(len(scene), sc.val_views)
         self.sources = {i: [s for s in scene.views[i].sources if s != i][:VAL_SOURCES] for i in refs}
         self.bf16 = conf.depth.bf16
+        self.complete, self.completion = sc.val_complete, conf.fusion
+        self.planes, self.refine = conf.depth.planes, conf.depth.refine
         self.inputs, fallback = {}, dp.scene_range(scene)
         for i in sorted(set(refs) | {s for ss in self.sources.values() for s in ss}):
             try:
@@ -76,6 +83,19 @@ class Validation:
                 logger.info(f"validation: skipping {e}")
         self.sources = {i: [s for s in ss if s in self.inputs] for i, ss in self.sources.items()
                         if i in self.inputs}
+
+    def _completed(self, store: _Maps, maps: dict[int, np.ndarray]) -> _Maps:
+        """The maps after the depth stage's last pass (planes, sky, refinement; ``selfsup.val_complete``),
+        each view's from the network maps of those of its sources the validation holds."""
+        from .planes import complete_view
+
+        out = {}
+        for i in maps:
+            sources = [s for s in self.scene.views[i].sources[:self.completion.num_sources]
+                       if s in maps and s != i]
+            out[i] = complete_view(store, i, sources, self.completion, self.planes, self.refine)[0] \
+                if sources else maps[i]
+        return _Maps(self.ws, self.scene, out)
 
     @torch.no_grad()
     def __call__(self, model: torch.nn.Module, device: torch.device) -> float:
@@ -90,6 +110,8 @@ class Validation:
             dp.drop_out_of_range(d, c, inp.bounds)
             maps[i] = d
         store = _Maps(self.ws, self.scene, maps)
+        if self.complete:
+            store = self._completed(store, maps)
         kept = total = 0
         for i, sources in self.sources.items():
             d, _ = validated_depth(store, i, sources, self.fconf)

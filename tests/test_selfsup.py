@@ -296,3 +296,43 @@ def test_an_interrupted_self_training_continues_with_the_next_round(tmp_path: Pa
         assert [int(r["step"]) for r in csv.DictReader(f)] == [0, 1, 2, 3]
     s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
     assert [r["round"] for r in s["pseudo_rounds"]] == [2]
+
+
+# -- the objective adaptation minimises ---------------------------------------------------------
+
+
+def test_adaptation_takes_the_objective_its_checkpoint_was_trained_with(tmp_path) -> None:
+    """Loss fields left at their defaults take the start checkpoint's recorded values; fields set away
+    from the default stay; a random start or a checkpoint without a recorded objective changes nothing."""
+    from patchrecon.models.registry import build_model, save_checkpoint
+
+    conf = PipelineConfig()
+    conf.loss = LossConfig(w_feature=0.0, w_smooth=0.3, smooth_norm="mean", stage_weights=(1.0, 1.0, 1.0))
+    model = build_model(conf.model)
+    trained = save_checkpoint(tmp_path / "trained.pt", model, conf.model, 5, conf)
+    bare = save_checkpoint(tmp_path / "bare.pt", model, conf.model, 5, None)
+    mine = LossConfig(w_ssim=0.5)
+    got = selfsup.checkpoint_objective(mine, str(trained))
+    assert (got.w_feature, got.w_smooth, got.smooth_norm) == (0.0, 0.3, "mean")
+    assert got.stage_weights == (1.0, 1.0, 1.0)
+    assert got.w_ssim == 0.5 and got.w_photo == LossConfig().w_photo
+    assert selfsup.checkpoint_objective(mine, str(bare)) == mine
+    assert selfsup.checkpoint_objective(mine, "random init") == mine
+
+
+def test_selfsupervise_minimises_its_start_checkpoint_s_objective(tmp_path: Path) -> None:
+    """The workspace's config records the objective adaptation used: the checkpoint's smoothness weight
+    (the config's own default differs), and the config's own with ``objective='config'``."""
+    import yaml
+
+    from patchrecon.models.registry import build_model, save_checkpoint
+
+    ws = make_plane_scene(tmp_path / "ws", n_views=4, sources=True)
+    trained = tiny_conf()
+    trained.loss.w_smooth = 0.25
+    start = save_checkpoint(tmp_path / "start.pt", build_model(trained.model), trained.model, 0, trained)
+    for objective, expected in (("checkpoint", 0.25), ("config", LossConfig().w_smooth)):
+        conf = _adapt_conf(1, start)
+        conf.selfsup.objective = objective
+        selfsup.main(conf, ws, overwrite=True)
+        assert yaml.safe_load(Workspace(ws).config_yaml.read_text())["loss"]["w_smooth"] == expected

@@ -35,7 +35,12 @@ def test_a_small_scene_is_skipped_and_a_large_one_gets_steps_within_its_budget()
     assert not large.skip and 20 <= large.steps <= sz.MAX_STEPS
     assert large.steps * large.step_s <= large.budget_s <= large.rest_s / 3 + 1e-9  # the cap
     assert large.max_minutes == pytest.approx(large.budget_s / 60)
-    assert large.val_every == sz.check_every(large.steps) and large.steps // large.val_every >= 3
+    assert large.val_every == sz.check_every(large.steps) == large.steps  # one check, after the last step
+    checked = sz.size_adaptation(400, (480, 640), 8.0, 640 * 480, val_views=3)
+    labelled = sz.size_adaptation(400, (480, 640), 8.0, 640 * 480, val_views=3, label_passes=1)
+    fixed = sz.COMPLETED_VIEW * 8.0 * 2 * 3 * (1 + 3)  # two checks of 3 views + 3 sources each
+    assert checked.steps * checked.step_s + fixed <= checked.budget_s and checked.steps < large.steps
+    assert labelled.skip and "validation and labelling" in labelled.skip  # a pass over 400 views
     more = sz.size_adaptation(800, (480, 640), 8.0, 640 * 480)
     assert more.steps > large.steps  # more views: more budget, more steps
 
@@ -80,9 +85,9 @@ def test_plan_for_sizes_only_what_the_user_left_at_its_default(tmp_path: Path) -
     conf.selfsup.height, conf.selfsup.width = 64, 96
     plan = sz.plan_for(conf, ws, _timer(calls))
     assert (plan.steps, plan.height, plan.width, plan.max_minutes) == (7, 64, 96, 30.0) and not calls
-    assert not plan.skip and plan.val_every == 5
+    assert not plan.skip and plan.val_every == 7  # one check, after the last step
     sc = sz.apply(plan, SelfSupConfig())
-    assert sc.validate and (sc.steps, sc.height, sc.width, sc.val_every) == (7, 64, 96, 5)
+    assert sc.validate and (sc.steps, sc.height, sc.width, sc.val_every) == (7, 64, 96, 7)
 
 
 # -- early stopping -------------------------------------------------------------------------------
@@ -153,7 +158,7 @@ def test_a_first_check_without_gain_discards_the_adaptation(tmp_path, monkeypatc
 def test_the_confirmed_share_is_high_for_the_true_depth_and_low_for_a_wrong_one(tmp_path) -> None:
     ws = Workspace(make_plane_scene(tmp_path / "ws", n_views=5, sources=True))
     conf = PipelineConfig()
-    conf.selfsup.val_image_size, conf.selfsup.val_views = 0, 2
+    conf.selfsup.val_image_size, conf.selfsup.val_views, conf.selfsup.val_complete = 0, 2, False
     val = Validation(conf, ws, Scene.from_json(ws.scene_json))
     assert len(val.sources) == 2 and all(len(s) >= 2 for s in val.sources.values())
 
@@ -171,6 +176,23 @@ def test_the_confirmed_share_is_high_for_the_true_depth_and_low_for_a_wrong_one(
 
     right, wrong = val(Fake(0.0), torch.device("cpu")), val(Fake(0.05), torch.device("cpu"))
     assert right > 0.8 and wrong < 0.3, (right, wrong)  # measured 0.93 / 0.06
+    conf.selfsup.val_complete = True  # the depth stage's planes pass and refinement first
+    completed = Validation(conf, ws, Scene.from_json(ws.scene_json))
+    right, wrong = completed(Fake(0.0), torch.device("cpu")), completed(Fake(0.05), torch.device("cpu"))
+    assert right > 0.6 and wrong < 0.3 and right > 4 * wrong, (right, wrong)  # measured 0.76 / 0.11
+
+
+def test_the_validation_maps_take_the_depth_stage_s_size_unless_told(tmp_path) -> None:
+    ws = Workspace(make_plane_scene(tmp_path / "ws", n_views=5, sources=True, width=160, height=128))
+    conf = PipelineConfig()
+    conf.depth.max_image_size = 96
+
+    def sizes() -> set:
+        return {inp.size for inp in Validation(conf, ws, Scene.from_json(ws.scene_json)).inputs.values()}
+
+    assert conf.selfsup.val_image_size == 0 and sizes() == {(77, 96)}  # (h, w) of 128x160 at ≤ 96
+    conf.selfsup.val_image_size = 64
+    assert sizes() == {(51, 64)}
 
 
 # -- the skip path in run -------------------------------------------------------------------------
