@@ -272,15 +272,20 @@ class SelfSupConfig:
     """The loss adaptation minimises: 'checkpoint' (the ``loss`` section the start checkpoint was trained
     with, recorded in it; the ``loss`` fields set away from their defaults, e.g. by --set, are kept) or
     'config' (``loss`` as configured). A random start, or a checkpoint without a recorded objective,
-    uses ``loss`` as configured either way."""
-    pseudo_rounds: int = 0
+    uses ``loss`` as configured either way. The shipped checkpoint was trained without the VGG term
+    and with λ4 0.1 on depth / mean; held-out seed 931 (8 presets, 8 views 320×240, 40 steps of
+    128×160), depth within 1 % / F@2: no adaptation 0.5945 / 0.4933, 'config' (VGG on) see the model
+    card, 'checkpoint' 0.5987 / 0.5036 (lr 5e-5 instead of 2e-4: 0.5982 / 0.5011)."""
+    pseudo_rounds: int = 1
     """Pseudo-label self-training rounds (0: photometric objective only). Round 1: the start network's
     depth → pseudo-labels (``patchrecon.pseudo``) → adaptation with ``loss.w_pseudo``; round r + 1
     recomputes the labels with round r's network. The ``steps`` are split evenly over the rounds.
-    Off by default: on held-out weak scenes (seeds 901, 906; 8 views 320×240, 40 steps of 160×128,
-    no feature term; 2 training seeds each) depth within 1 % went 0.195 (no adaptation) → 0.215
-    (photometric) → 0.217 (1 round) → 0.219 (2 rounds): the rounds' gain is within the run-to-run
-    spread (up to 0.01 between seeds). Each round adds one labelling pass (~12 s for those 8 views)."""
+    Each round adds one labelling pass (with ``pseudo_complete`` a completed depth pass of every view
+    at ``max_image_size``); in `run` the rounds are dropped when that pass does not fit the budget
+    (``selfsup_sizing.plan_for``). Held-out synthetic scenes (8 presets, 8 views 320×240, 40 steps of
+    128×160, the checkpoint's objective, no validation), depth within 1 % over no adaptation:
+    photometric +0.004 (seed 931) / +0.005 (991), one completed round +0.012 / +0.013, most of it on
+    the weakly textured presets (weak 991: 0.598 → 0.694)."""
     pseudo_min_views: int = 3
     """N2 of the fusion test that confirms a pixel as a pseudo-label (0: fusion's per-pixel rule,
     ``fusion.rule``); the other thresholds are ``fusion``'s but for ``pseudo_max_depth_error``.
@@ -294,7 +299,7 @@ class SelfSupConfig:
     ``max_depth_error`` for the labels; 0: fusion's own)."""
     pseudo_sfm: bool = True
     """Also use the SfM track points of ``sparse/`` as pseudo-labels (in the views of their track)."""
-    pseudo_complete: bool = False
+    pseudo_complete: bool = True
     """Label from the depth stage's finished maps: the labelling network's maps go through the planes
     pass and the photometric refinement (``depth.planes``, ``depth.refine``) before fusion's verdict,
     so the student learns the completed, refined depths rather than its teacher's raw ones."""
@@ -316,8 +321,11 @@ class SelfSupConfig:
     kept. `run` turns it on with ``auto_size``. Local runs only."""
     val_every: int = 0
     """Steps between validations (0: one check, after the last step: keep the adaptation or not)."""
-    val_views: int = 3
-    """Validation views (evenly spread) whose confirmed share is measured, each with 3 sources."""
+    val_views: int = 1
+    """Validation views (evenly spread) whose confirmed share is measured, each with 3 sources (a check
+    is a completed depth pass of these and their sources). One view was enough: held-out seed 991, the
+    same adaptations, the check at 320 px of one view kept 4 scenes whose depth within 1 % changed by
+    +0.096, +0.022, +0.008, −0.001 and discarded the 4 that lost 0.002–0.011."""
     val_image_size: int = 0
     """Longest side of the validation depth maps (0: the depth stage's, ``depth.max_image_size``).
     Smaller maps do not judge the depth the run delivers: held-out seed 931, 8 presets, a 40-step

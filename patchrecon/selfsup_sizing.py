@@ -27,8 +27,10 @@ import dataclasses
 import math
 import time
 from dataclasses import dataclass
+from functools import partial as bind
 
 from .config import PipelineConfig, SelfSupConfig
+from .log import logger
 from .selfsup_validation import VAL_SOURCES
 from .workspace import Workspace
 
@@ -72,6 +74,8 @@ class Plan:
     skip: str = ""
     calibrate_s: float = 0.0
     """Seconds the sizing itself took (with ``time_depth_view``: the timed depth inference)."""
+    pseudo_rounds: int = -1
+    """Pseudo-label rounds (−1: as configured; 0: their labelling passes did not fit the budget)."""
 
 
 def check_every(steps: int) -> int:
@@ -196,8 +200,14 @@ def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time)
     share = sc.budget_share
     if explicit(sc, "max_minutes"):  # the user's time: share of nothing, all of theirs
         share = 60 * sc.max_minutes / max(n * (view_s + FUSE_S_PER_MPIX * px / 1e6), 1e-9)
-    plan = size_adaptation(n, hw, view_s, px, conf.depth.num_views, conf.train.num_sources, share,
-                           sc.min_steps, sc.val_views, max(sc.pseudo_rounds, 0))
+    size = bind(size_adaptation, n, hw, view_s, px, conf.depth.num_views, conf.train.num_sources, share,
+                sc.min_steps, sc.val_views)
+    plan = size(max(sc.pseudo_rounds, 0))
+    if plan.skip and sc.pseudo_rounds > 0:  # the labelling passes do not fit: photometric alone, if that does
+        plain = size(0)
+        if not plain.skip:
+            logger.info(f"self-supervision without pseudo-labels: with their labelling, {plan.skip}")
+            plan = dataclasses.replace(plain, pseudo_rounds=0)
     if explicit(sc, "height", "width"):
         plan.height, plan.width = sc.height, sc.width
     plan.val_every, plan.calibrate_s = sc.val_every or plan.val_every, calibrate_s
@@ -205,6 +215,8 @@ def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time)
 
 
 def apply(plan: Plan, sc: SelfSupConfig) -> SelfSupConfig:
-    """``sc`` with the plan's steps, crop, minutes and validation."""
+    """``sc`` with the plan's steps, crop, minutes, validation and pseudo-label rounds."""
+    rounds = sc.pseudo_rounds if plan.pseudo_rounds < 0 else plan.pseudo_rounds
     return dataclasses.replace(sc, steps=plan.steps, height=plan.height, width=plan.width,
-                               max_minutes=plan.max_minutes, val_every=plan.val_every, validate=True)
+                               max_minutes=plan.max_minutes, val_every=plan.val_every, validate=True,
+                               pseudo_rounds=rounds)

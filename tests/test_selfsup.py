@@ -205,7 +205,7 @@ def _adapt_conf(steps: int, start: Path, lr: float = 1e-2) -> PipelineConfig:
     conf = tiny_conf()
     sc = conf.selfsup
     sc.weights, sc.steps, sc.height, sc.width, sc.max_image_size = str(start), steps, 64, 64, 0
-    sc.eval_views, sc.checkpoint_every, sc.lr = 4, 0, lr
+    sc.eval_views, sc.checkpoint_every, sc.lr, sc.pseudo_rounds = 4, 0, lr, 0
     return conf
 
 

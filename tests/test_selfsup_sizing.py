@@ -230,3 +230,17 @@ def test_run_skips_an_adaptation_its_budget_cannot_pay_for_and_says_why_once(tmp
     path = ws.checkpoints / "adapted.pt"
     assert _weights_changed(path, start) == 0.0 and torch.load(path, weights_only=True)["discarded"]
     assert not (ws.root / "logs" / "selfsup_log.csv").exists()  # not one step spent
+
+
+def test_pseudo_label_rounds_that_do_not_fit_are_dropped_before_the_adaptation(tmp_path: Path) -> None:
+    """A labelling pass over every view costs more than the budget of a third of the depth stage: the
+    plan adapts photometrically (rounds 0) when that fits, and keeps the rounds when the budget has room."""
+    ws = Workspace(make_plane_scene(tmp_path / "ws", n_views=150, width=80, height=64))
+    conf = PipelineConfig()
+    conf.selfsup.pseudo_rounds = 1
+    plan = sz.plan_for(conf, ws, lambda c, w: (8.0, 640 * 480))
+    assert not plan.skip and plan.pseudo_rounds == 0 and plan.steps >= conf.selfsup.min_steps
+    assert sz.apply(plan, conf.selfsup).pseudo_rounds == 0
+    conf.selfsup.budget_share = 3.0
+    roomy = sz.plan_for(conf, ws, lambda c, w: (8.0, 640 * 480))
+    assert not roomy.skip and roomy.pseudo_rounds == -1 and sz.apply(roomy, conf.selfsup).pseudo_rounds == 1
