@@ -274,8 +274,9 @@ class SelfSupConfig:
     'config' (``loss`` as configured). A random start, or a checkpoint without a recorded objective,
     uses ``loss`` as configured either way. The shipped checkpoint was trained without the VGG term
     and with λ4 0.1 on depth / mean; held-out seed 931 (8 presets, 8 views 320×240, 40 steps of
-    128×160), depth within 1 % / F@2: no adaptation 0.5945 / 0.4933, 'config' (VGG on) see the model
-    card, 'checkpoint' 0.5987 / 0.5036 (lr 5e-5 instead of 2e-4: 0.5982 / 0.5011)."""
+    128×160, no pseudo-labels, no validation), depth within 1 % / F@2: no adaptation 0.5945 / 0.4933,
+    'config' (VGG on, the paper's λ4 0.01 on the depth range) 0.5883 / 0.4873, 'checkpoint' 0.5987 /
+    0.5036 (with lr 5e-5 instead of 2e-4: 0.5982 / 0.5011)."""
     pseudo_rounds: int = 1
     """Pseudo-label self-training rounds (0: photometric objective only). Round 1: the start network's
     depth → pseudo-labels (``patchrecon.pseudo``) → adaptation with ``loss.w_pseudo``; round r + 1
@@ -314,11 +315,12 @@ class SelfSupConfig:
     min_steps: int = 20
     """With ``auto_size``: fewer steps fit in the budget → no adaptation (one line says so; summary.json
     records why). The measured gains (see ``pseudo_rounds``) took 40 steps."""
-    validate: bool = False
-    """Every ``val_every`` steps, the share of the pixels of ``val_views`` views that ``val_min_views``
-    sources confirm (fusion's consistency test, ``selfsup_validation``); stop after ``val_patience``
-    checks without gain and keep the best weights; no gain at the first check → the start weights are
-    kept. `run` turns it on with ``auto_size``. Local runs only."""
+    validate: bool = True
+    """Every ``val_every`` steps (by default once, after the last step), the share of the pixels of
+    ``val_views`` views that ``val_min_views`` sources confirm after the depth stage
+    (``selfsup_validation``); stop after ``val_patience`` checks without gain and keep the best
+    weights; no gain at the first check → the start weights are kept (``discarded`` says why).
+    Local runs only."""
     val_every: int = 0
     """Steps between validations (0: one check, after the last step: keep the adaptation or not)."""
     val_views: int = 1

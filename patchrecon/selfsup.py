@@ -25,13 +25,14 @@ batch is the workers' count), so the weights stay identical everywhere; rank 0 w
 checkpoints and ``logs/selfsup_log.csv``, rank r > 0 ``logs/selfsup_log.rank<r>.csv``. The stop on
 time is agreed by all ranks. Pseudo-label rounds run only locally.
 
-Validation (``validate``, local runs; `run` turns it on with ``auto_size``, sized by
-``selfsup_sizing``): every ``val_every`` steps and at the end, the share of a few small views' pixels
-that fusion's consistency test confirms (``selfsup_validation``); the adaptation stops after
-``val_patience`` checks without gain and keeps the best weights. When no check beats the start
-weights (or the first check does not), ``adapted.pt`` holds the start weights, with ``discarded``
-saying why (also in summary.json): depth then uses the start weights. A plan with ``skip`` (too
-little budget) writes the start weights without adapting.
+Validation (``validate``, on by default, local runs; `run` sizes it with ``auto_size``, see
+``selfsup_sizing``): every ``val_every`` steps (by default once, after the last step), the share of
+a view's pixels that fusion's consistency test confirms after the depth stage's planes pass and
+refinement (``selfsup_validation``); the adaptation stops after ``val_patience`` checks without gain
+and keeps the best weights. When no check beats the start weights (or the first check does not),
+``adapted.pt`` holds the start weights, with ``discarded`` saying why (also in summary.json): depth
+then uses the start weights. A plan with ``skip`` (too little budget) writes the start weights
+without adapting.
 """
 
 from __future__ import annotations

@@ -205,7 +205,7 @@ def _adapt_conf(steps: int, start: Path, lr: float = 1e-2) -> PipelineConfig:
     conf = tiny_conf()
     sc = conf.selfsup
     sc.weights, sc.steps, sc.height, sc.width, sc.max_image_size = str(start), steps, 64, 64, 0
-    sc.eval_views, sc.checkpoint_every, sc.lr, sc.pseudo_rounds = 4, 0, lr, 0
+    sc.eval_views, sc.checkpoint_every, sc.lr, sc.pseudo_rounds, sc.validate = 4, 0, lr, 0, False
     return conf
 
 
@@ -254,7 +254,7 @@ def test_two_pseudo_label_rounds_relabel_with_the_student(synthetic: Path, tmp_p
     conf.loss.w_feature = 0.0
     sc = conf.selfsup
     sc.steps, sc.pseudo_rounds, sc.height, sc.width, sc.eval_views, sc.lr = 2, 2, 64, 96, 1, 1e-3
-    sc.max_image_size = 128
+    sc.max_image_size, sc.validate = 128, False  # (the check could keep the start weights)
     conf.train.num_sources, conf.train.bf16, conf.depth.num_views = 2, False, 3
     path = selfsup.main(conf, ws)
     s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
