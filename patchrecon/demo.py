@@ -36,6 +36,9 @@ def demo_config() -> PipelineConfig:
     replace_path(conf, "depth.max_image_size", 0)
     replace_path(conf, "selfsup.steps", 20)
     replace_path(conf, "selfsup.max_minutes", 4.0)
+    # no pseudo-label round: its labelling pass (a completed fp32 depth pass of the 12 views) would
+    # take longer than the rest of the demo
+    replace_path(conf, "selfsup.pseudo_rounds", 0)
     return conf
 
 
