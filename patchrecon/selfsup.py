@@ -23,7 +23,8 @@ workers): every worker runs the same adaptation from the same weights on its own
 (seed + rank), the gradients are averaged over the workers before each Adam step (the effective
 batch is the workers' count), so the weights stay identical everywhere; rank 0 writes the
 checkpoints and ``logs/selfsup_log.csv``, rank r > 0 ``logs/selfsup_log.rank<r>.csv``. The stop on
-time is agreed by all ranks. Pseudo-label rounds run only locally.
+time is agreed by all ranks. Pseudo-label rounds and the validation run only locally (a data-parallel
+adaptation goes without them, saying so).
 
 Validation (``validate``, on by default, local runs; `run` sizes it with ``auto_size``, see
 ``selfsup_sizing``): every ``val_every`` steps (by default once, after the last step), the share of
@@ -38,7 +39,7 @@ without adapting.
 from __future__ import annotations
 
 import shutil
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from functools import partial as bind
 from pathlib import Path
 
@@ -200,8 +201,9 @@ def _adapt_parallel(conf: PipelineConfig, ws: Workspace, ex: Executor) -> dict:
     """The adaptation on the executor's data-parallel workers; the driver's config takes rank 0's
     model section and notes (as a local run would change them)."""
     if conf.selfsup.pseudo_rounds > 0:
-        raise PatchreconError("selfsupervise on several workers runs without pseudo-label rounds: use "
-                              "--executor local, or --set selfsup.pseudo_rounds=0")
+        logger.info("pseudo-label rounds run only locally (--executor local): adapting on the workers "
+                    "without them")
+        conf.selfsup = replace(conf.selfsup, pseudo_rounds=0)
     out = ex.data_parallel(_adapt_rank, (conf, ws))
     conf.model = from_dict(ModelConfig, out["model"])
     conf.notes += [n for n in out["notes"] if n not in conf.notes]
