@@ -158,6 +158,7 @@ def _selfsup_conf(steps: int, every: int = 2) -> PipelineConfig:
     sc = conf.selfsup
     sc.weights, sc.steps, sc.height, sc.width, sc.max_image_size = "none", steps, 64, 64, 0
     sc.eval_views, sc.checkpoint_every = 2, every
+    sc.pseudo_rounds, sc.validate = 0, False  # (the trainer and its resume; those have tests of their own)
     return conf
 
 
