@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import PipelineConfig, preset, replace_path
+from .config import PipelineConfig, SelfSupConfig, preset, replace_path
 from .log import console
 from .pipeline import RunOptions, run, write_report
 
@@ -31,14 +31,16 @@ class DemoScene:
 
 
 def demo_config() -> PipelineConfig:
-    """The `fast` preset, sized so the demo stays well under 10 minutes on 2 cores."""
+    """The `fast` preset at the scene's full size, with the adaptation sized as `run` sizes it
+    (``selfsup_sizing``: ≤ ``budget_share`` of depth + fusion, skipped when ``min_steps`` do not fit),
+    so the demo stays well under 10 minutes on 2 cores. On its 12 views of 480×360 a third of depth +
+    fusion (~20 s) buys no step, so `run` skips the adaptation and says why (20 fixed steps and their
+    two completed checks took 100 s of a 166 s demo on this CPU, and the check discarded them)."""
     conf = preset("fast")
     replace_path(conf, "depth.max_image_size", 0)
-    replace_path(conf, "selfsup.steps", 20)
-    replace_path(conf, "selfsup.max_minutes", 4.0)
-    # no pseudo-label round: its labelling pass (a completed fp32 depth pass of the 12 views) would
-    # take longer than the rest of the demo
-    replace_path(conf, "selfsup.pseudo_rounds", 0)
+    default = SelfSupConfig()
+    for name in ("steps", "max_minutes"):  # the preset's explicit steps would bypass the sizing
+        replace_path(conf, f"selfsup.{name}", getattr(default, name))
     return conf
 
 

@@ -103,14 +103,10 @@ def complete_maps(conf: PipelineConfig, maps: Workspace, scene: Scene, done: lis
     and refinement (``depth.planes``, ``depth.refine``) of every view in ``done``, all computed from
     the network's maps before any is rewritten (each view's pass reads its sources' maps)."""
     from .fusion import MapStore
-    from .planes import complete_view
+    from .planes import complete_views
 
-    fconf = conf.fusion
-    store = MapStore(maps, scene, capacity=fconf.num_sources + 2)
-    out = {}
-    for i, sources in labelled_sources(scene, done, fconf.num_sources).items():
-        if sources:
-            out[i] = complete_view(store, i, sources, fconf, conf.depth.planes, conf.depth.refine)[:2]
+    store = MapStore(maps, scene, capacity=conf.fusion.num_sources + 2)
+    out = complete_views(store, done, conf.fusion, conf.depth.planes, conf.depth.refine)
     for i, (d, c) in out.items():
         write_pfm(maps.depth_path(scene.views[i].stem), d)
         write_pfm(maps.conf_path(scene.views[i].stem), c)

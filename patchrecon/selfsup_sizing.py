@@ -74,8 +74,9 @@ class Plan:
     skip: str = ""
     calibrate_s: float = 0.0
     """Seconds the sizing itself took (with ``time_depth_view``: the timed depth inference)."""
-    pseudo_rounds: int = -1
-    """Pseudo-label rounds (−1: as configured; 0: their labelling passes did not fit the budget)."""
+    pseudo_rounds: int = 0
+    """Pseudo-label rounds, each one labelling pass over every view (0: photometric adaptation alone,
+    as configured or because the passes did not fit the budget)."""
 
 
 def check_every(steps: int) -> int:
@@ -100,12 +101,12 @@ def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, dept
 
     rest = n_views · (view_s + FUSE_S_PER_MPIX · depth_px / 1e6); budget = share · rest; steps =
     clip(STEPS_PER_VIEW · n_views, min_steps, MAX_STEPS) on the largest crop of ``CROPS`` inside the
-    images whose steps fit (step = STEP_COST · view_s · 2(1 + sources) · crop px / (n1 · depth_px),
-    plus one validation per ``check_every`` steps at a tenth of a step), else the steps the smallest
-    crop affords; fewer than ``min_steps`` → ``skip``. The budget first pays the fixed passes: the
-    validation's two checks (start weights, last step) of ``val_views`` views and their sources, and
-    ``label_passes`` pseudo-labelling passes over every view, each a completed depth view
-    (``COMPLETED_VIEW`` · ``view_s``).
+    images whose steps fit (step = STEP_COST · view_s · 2(1 + sources) · crop px / (n1 · depth_px)),
+    else the steps the smallest crop affords; fewer than ``min_steps`` → ``skip``. The budget first
+    pays the fixed passes: the validation's two checks (start weights, last step) of ``val_views``
+    views and their sources, and ``label_passes`` pseudo-labelling passes over every view, each a
+    completed depth view (``COMPLETED_VIEW`` · ``view_s``). The plan's ``pseudo_rounds`` is
+    ``label_passes``.
 
     Example:
         >>> p = size_adaptation(8, (240, 320), 2.0, 320 * 240)
@@ -113,9 +114,9 @@ def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, dept
         (True, 17.8, 5.9)
         >>> p = size_adaptation(100, (480, 640), 8.0, 640 * 480)
         >>> p.skip, p.steps, (p.height, p.width), p.val_every
-        ('', 42, (128, 160), 42)
+        ('', 46, (128, 160), 46)
         >>> size_adaptation(100, (480, 640), 8.0, 640 * 480, val_views=1).steps  # two checks of 4 views
-        28
+        31
     """
     rest = n_views * (view_s + FUSE_S_PER_MPIX * depth_px / 1e6)
     budget = share * rest
@@ -125,13 +126,13 @@ def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, dept
     fitting = [c for c in CROPS if crop_fits(image_hw, c)] or [CROPS[-1]]
 
     def step_s(crop: tuple[int, int]) -> float:
-        train = STEP_COST * view_s * 2 * (1 + sources) * crop[0] * crop[1] / (n1 * max(depth_px, 1))
-        return train * 1.1  # + one validation (~a tenth of a step) per check_every steps, rounded up
+        return STEP_COST * view_s * 2 * (1 + sources) * crop[0] * crop[1] / (n1 * max(depth_px, 1))
 
     left = max(budget - fixed, 0.0)
     crop = next((c for c in fitting if want * step_s(c) <= left), fitting[-1])
     steps = min(want, int(left // step_s(crop)))
-    plan = Plan(steps, crop[0], crop[1], budget / 60, check_every(steps), rest, budget, step_s(crop))
+    plan = Plan(steps, crop[0], crop[1], budget / 60, check_every(steps), rest, budget, step_s(crop),
+                pseudo_rounds=label_passes)
     if steps < min_steps:
         passes = f" after ~{fixed:.0f} s of validation and labelling" if fixed > 0 else ""
         plan.skip = (f"{budget:.0f} s (≤ {share:.2g} of the ~{rest:.0f} s of depth + fusion) buys{passes} "
@@ -193,7 +194,7 @@ def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time)
         crop = (sc.height, sc.width) if explicit(sc, "height", "width") else \
             next((c for c in CROPS if crop_fits(hw, c)), CROPS[-1])
         return Plan(sc.steps, *crop, sc.max_minutes, sc.val_every or check_every(sc.steps), 0.0,
-                    60 * sc.max_minutes, 0.0)
+                    60 * sc.max_minutes, 0.0, pseudo_rounds=sc.pseudo_rounds)
     t0 = time.perf_counter()
     view_s, px = view_time(conf, ws)
     calibrate_s = time.perf_counter() - t0
@@ -207,7 +208,7 @@ def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time)
         plain = size(0)
         if not plain.skip:
             logger.info(f"self-supervision without pseudo-labels: with their labelling, {plan.skip}")
-            plan = dataclasses.replace(plain, pseudo_rounds=0)
+            plan = plain
     if explicit(sc, "height", "width"):
         plan.height, plan.width = sc.height, sc.width
     plan.val_every, plan.calibrate_s = sc.val_every or plan.val_every, calibrate_s
@@ -216,7 +217,6 @@ def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time)
 
 def apply(plan: Plan, sc: SelfSupConfig) -> SelfSupConfig:
     """``sc`` with the plan's steps, crop, minutes, validation and pseudo-label rounds."""
-    rounds = sc.pseudo_rounds if plan.pseudo_rounds < 0 else plan.pseudo_rounds
     return dataclasses.replace(sc, steps=plan.steps, height=plan.height, width=plan.width,
                                max_minutes=plan.max_minutes, val_every=plan.val_every, validate=True,
-                               pseudo_rounds=rounds)
+                               pseudo_rounds=plan.pseudo_rounds)

@@ -87,15 +87,10 @@ class Validation:
     def _completed(self, store: _Maps, maps: dict[int, np.ndarray]) -> _Maps:
         """The maps after the depth stage's last pass (planes, sky, refinement; ``selfsup.val_complete``),
         each view's from the network maps of those of its sources the validation holds."""
-        from .planes import complete_view
+        from .planes import complete_views
 
-        out = {}
-        for i in maps:
-            sources = [s for s in self.scene.views[i].sources[:self.completion.num_sources]
-                       if s in maps and s != i]
-            out[i] = complete_view(store, i, sources, self.completion, self.planes, self.refine)[0] \
-                if sources else maps[i]
-        return _Maps(self.ws, self.scene, out)
+        done = complete_views(store, list(maps), self.completion, self.planes, self.refine)
+        return _Maps(self.ws, self.scene, {i: done[i][0] if i in done else d for i, d in maps.items()})
 
     @torch.no_grad()
     def __call__(self, model: torch.nn.Module, device: torch.device) -> float:

@@ -90,6 +90,20 @@ def test_plan_for_sizes_only_what_the_user_left_at_its_default(tmp_path: Path) -
     assert sc.validate and (sc.steps, sc.height, sc.width, sc.val_every) == (7, 64, 96, 7)
 
 
+def test_the_demo_leaves_its_adaptation_to_the_sizing_which_skips_it_on_its_scene(tmp_path: Path) -> None:
+    """`make demo` adapts as `run` would: not fixed steps (its 20 steps and their two completed checks
+    cost 100 s of its 166 s on this CPU, and the check discarded them)."""
+    from patchrecon.demo import DemoScene, demo_config
+
+    conf, scene = demo_config(), DemoScene()
+    assert conf.selfsup.auto_size and not sz.explicit(conf.selfsup, "steps", "max_minutes")
+    ws = Workspace(make_plane_scene(tmp_path / "ws", n_views=scene.num_views, width=scene.width,
+                                    height=scene.height))
+    plan = sz.plan_for(conf, ws)
+    assert plan.skip and "min_steps" in plan.skip
+    assert plan.budget_s == pytest.approx(plan.rest_s / 3) and plan.budget_s < 30
+
+
 # -- early stopping -------------------------------------------------------------------------------
 
 
@@ -243,4 +257,4 @@ def test_pseudo_label_rounds_that_do_not_fit_are_dropped_before_the_adaptation(t
     assert sz.apply(plan, conf.selfsup).pseudo_rounds == 0
     conf.selfsup.budget_share = 3.0
     roomy = sz.plan_for(conf, ws, lambda c, w: (8.0, 640 * 480))
-    assert not roomy.skip and roomy.pseudo_rounds == -1 and sz.apply(roomy, conf.selfsup).pseudo_rounds == 1
+    assert not roomy.skip and roomy.pseudo_rounds == 1 and sz.apply(roomy, conf.selfsup).pseudo_rounds == 1
