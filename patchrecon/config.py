@@ -461,6 +461,15 @@ class PlanesConfig:
     inside a region are kept as support."""
     tolerance: float = 0.015
     """Relative depth error of a plane's inliers."""
+    deep_tolerance: float = 0.003
+    """In a blank region, a confirmed depth deeper inside than ``support_reach`` that is off its plane
+    by more than this (relative) takes the plane's depth. Adapted networks guess blank surfaces close
+    to their plane, within the inlier ``tolerance`` but coarser than the plane. Chosen on seed 931
+    (rerunning the pass on the same network maps, 1.5 % → 0.5 % → 0.3 %): weak within 1 % 0.544 →
+    0.555 → 0.556, F@2 0.519 → 0.533 → 0.535; facade_weak 0.531 → 0.541 → 0.542, F@2 0.184 → 0.189 →
+    0.190; with the pseudo-label adaptation weak F@2 0.573 → 0.586 (hard and the textured presets
+    have no blank region: unchanged). Seed 991, 1.5 % → 0.3 %: weak 0.598 → 0.609, F@2 0.583 → 0.592;
+    facade_weak 0.486 → 0.495, F@2 0.196 → 0.199; adapted weak F@2 0.559 → 0.569."""
     min_inliers: float = 0.25
     """Share of a region's confirmed pixels the plane must explain."""
     min_spread: float = 0.3

@@ -219,7 +219,7 @@ def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf:
         if blank[r]:  # the confirmed guesses the plane did not rest on, where they are off it
             deep = region & (support > 0) & ~reach
             q = plane[0] * x[deep] + plane[1] * y[deep] + plane[2]
-            target[deep] = np.abs(q * support[deep] - 1) > conf.tolerance
+            target[deep] = np.abs(q * support[deep] - 1) > conf.deep_tolerance
         q = plane[0] * x[target] + plane[1] * y[target] + plane[2]
         d = 1.0 / np.maximum(q, 1e-12)
         ok = (q > 0) & (d >= bounds[0]) & (d <= bounds[1])

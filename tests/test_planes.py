@@ -81,10 +81,14 @@ def test_plane_support_is_the_edge_band_not_the_guesses_deep_inside():
         assert filled[target].all()
         assert np.abs(out[target] / want[target] - 1).max() < 1e-3, reach
     # on the edge band's plane (reach 2), the confirmed guesses deep inside are replaced too where they
-    # are off it (the two planes cross: near the crossing the guesses are within its tolerance)
-    off = inner & (np.abs(guess / truth - 1) > conf.tolerance)
-    assert filled[off].all() and off.sum() > 0.9 * inner.sum()
-    assert np.abs(out[labels > 0] / truth[labels > 0] - 1).max() < conf.tolerance
+    # are off it by more than deep_tolerance (the two planes cross: near the crossing they are not),
+    # also those the plane's own inlier tolerance would count as on it
+    err = np.abs(guess / truth - 1)
+    off = inner & (err > conf.deep_tolerance)
+    near = off & (err < conf.tolerance)
+    assert conf.deep_tolerance < conf.tolerance and near.sum() > 20
+    assert filled[off].all() and off.sum() > 0.95 * inner.sum()
+    assert np.abs(out[labels > 0] / truth[labels > 0] - 1).max() < conf.deep_tolerance
     # a region whose photo has texture (spread 3 grey levels) is not blank: every confirmed pixel
     # supports its plane, as the network saw something there, and none is replaced
     grey = 150 + np.random.default_rng(3).normal(0, 3, (h, w))
