@@ -277,16 +277,19 @@ class SelfSupConfig:
     128×160, no pseudo-labels, no validation), depth within 1 % / F@2: no adaptation 0.5945 / 0.4933,
     'config' (VGG on, the paper's λ4 0.01 on the depth range) 0.5883 / 0.4873, 'checkpoint' 0.5987 /
     0.5036 (with lr 5e-5 instead of 2e-4: 0.5982 / 0.5011)."""
-    pseudo_rounds: int = 1
+    pseudo_rounds: int = 0
     """Pseudo-label self-training rounds (0: photometric objective only). Round 1: the start network's
     depth → pseudo-labels (``patchrecon.pseudo``) → adaptation with ``loss.w_pseudo``; round r + 1
     recomputes the labels with round r's network. The ``steps`` are split evenly over the rounds.
     Each round adds one labelling pass (with ``pseudo_complete`` a completed depth pass of every view
     at ``max_image_size``); in `run` the rounds are dropped when that pass does not fit the budget
-    (``selfsup_sizing.plan_for``). Held-out synthetic scenes (8 presets, 8 views 320×240, 40 steps of
-    128×160, the checkpoint's objective, no validation), depth within 1 % over no adaptation:
-    photometric +0.004 (seed 931) / +0.005 (991), one completed round +0.012 / +0.013, most of it on
-    the weakly textured presets (weak 991: 0.598 → 0.694)."""
+    (``selfsup_sizing.plan_for``). Off by default since the planes pass replaces a blank region's
+    near-plane guesses (``depth.planes.deep_tolerance``), which gave the round most of its gain:
+    held-out synthetic scenes (8 presets, 8 views 320×240, 40 steps of 128×160, the checkpoint's
+    objective, validated), one completed round over the photometric adaptation, depth within 1 % /
+    F@2: seed 931 (chose) +0.0008 / −0.0033 (with ``loss.pseudo_beta`` 0.003: +0.0004 / −0.0036);
+    seed 991 +0.0042 / −0.0047, training seed 1 +0.0125 / −0.0012 (weak F@2 0.592 → 0.557 / 0.582).
+    With the former 1.5 % replacement the round gained +0.012 (931) / +0.013 (991) within 1 %."""
     pseudo_min_views: int = 3
     """N2 of the fusion test that confirms a pixel as a pseudo-label (0: fusion's per-pixel rule,
     ``fusion.rule``); the other thresholds are ``fusion``'s but for ``pseudo_max_depth_error``.
