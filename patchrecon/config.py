@@ -287,9 +287,11 @@ class SelfSupConfig:
     near-plane guesses (``depth.planes.deep_tolerance``), which gave the round most of its gain:
     held-out synthetic scenes (8 presets, 8 views 320×240, 40 steps of 128×160, the checkpoint's
     objective, validated), one completed round over the photometric adaptation, depth within 1 % /
-    F@2: seed 931 (chose) +0.0008 / −0.0033 (with ``loss.pseudo_beta`` 0.003: +0.0004 / −0.0036);
+    F@2: seed 931 (chose) +0.0008 / −0.0033 (``loss.pseudo_beta`` 0.003: +0.0004 / −0.0036; ``lr``
+    1e-4: −0.0020 / −0.0062; ``loss.w_pseudo`` 0.3: −0.0029 / −0.0055);
     seed 991 +0.0042 / −0.0047, training seed 1 +0.0125 / −0.0012 (weak F@2 0.592 → 0.557 / 0.582).
-    With the former 1.5 % replacement the round gained +0.012 (931) / +0.013 (991) within 1 %."""
+    With the former 1.5 % replacement, unvalidated, it gained +0.012 (931) / +0.013 (991) within 1 %
+    over no adaptation, the photometric adaptation +0.004 / +0.005."""
     pseudo_min_views: int = 3
     """N2 of the fusion test that confirms a pixel as a pseudo-label (0: fusion's per-pixel rule,
     ``fusion.rule``); the other thresholds are ``fusion``'s but for ``pseudo_max_depth_error``.
