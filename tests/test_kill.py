@@ -101,7 +101,18 @@ def _exists(path: Path):
 
 
 def _count(folder: Path, pattern: str, n: int):
-    return lambda: len(list(folder.glob(pattern))) >= n
+    """Holds once ``n`` files match and this run wrote one of them: more than at the first call (the
+    run's start). A resumed stage may find ``n`` already there, left by the point before it (a kill
+    up to ``jitter`` s late on small maps); signalled at once, the run would die inside Python's
+    start-up instead of in the stage."""
+    start: list[int] = []
+
+    def trigger() -> bool:
+        k = len(list(folder.glob(pattern)))
+        if not start:
+            start.append(k)
+        return k >= n and k > start[0]
+    return trigger
 
 
 def _sorted_points(ply: Path) -> np.ndarray:
@@ -174,16 +185,20 @@ def test_kill_9_then_rerun_gives_the_uninterrupted_cloud(scene, runs, tmp_path, 
         during = _second_run_refused(scene, out) if plan[i] == "selfsupervise" else None
         code, stage, err = _interrupt(scene, out, trigger, sig, during, delays(0, jitter))
         killed.append(stage)
-        if sig == signal.SIGINT:
+        finished = code == 0 and jitter > 0  # the jittered signal came after the run had ended
+        if finished:
+            assert (out / "mesh.ply").exists() and not (out / ".lock").exists(), (stage, err[-2000:])
+        elif sig == signal.SIGINT:
             assert code == 130, err[-2000:]
             last = err.strip().splitlines()[-1]
-            where = r"stage depth \(\d of 5 views done, stopped at view \d+\.png\)" if stage == "depth" \
-                else f"stage {stage}( \\(.+\\))?"  # (a jittered signal may land in the next stage)
+            # (a jittered signal may land after the last view, in the planes pass, or in the next stage)
+            where = r"stage depth \(\d of 5 views done(, stopped at view \d+\.png)?\)" if stage == "depth" \
+                else f"stage {stage}( \\(.+\\))?"
             rest = "rerun the same command to continue where it stopped"
             assert re.fullmatch(f"interrupted in {where}: {rest}", last), last
         else:
             assert code == -signal.SIGKILL, (stage, err[-2000:])
-        if stage != "start":  # (killed while importing: no lock taken yet)
+        if stage != "start" and not finished:  # (killed while importing: no lock taken yet)
             assert (out / ".lock").exists() == (sig == signal.SIGKILL)  # SIGINT releases it
         _all_complete(out)  # (a killed writer's temporary file may stay: hidden, named .tmp)
     print(f"interrupted in {killed}")
