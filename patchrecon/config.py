@@ -717,7 +717,9 @@ class PipelineConfig:
 
 PRESETS: dict[str, dict[str, Any]] = {
     "default": {},
-    "fast": {"selfsup.steps": 40, "depth.max_image_size": 640, "mesh.depth": 8,
+    # fast: smaller depth maps, crops and mesh; its adaptation is sized by `run` like the default's
+    # (fixed steps pass its budget: the demo's 20 steps + checks took 100 s of 166 s, its 40 4 min)
+    "fast": {"depth.max_image_size": 640, "mesh.depth": 8,
              "selfsup.height": 128, "selfsup.width": 160, "selfsup.max_image_size": 320,
              "depth.refine.rounds": 2},
     "quality": {"selfsup.steps": 400, "selfsup.max_minutes": 30.0, "mesh.depth": 10,

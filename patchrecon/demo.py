@@ -7,7 +7,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from pathlib import Path
 
-from .config import PipelineConfig, SelfSupConfig, preset, replace_path
+from .config import PipelineConfig, preset, replace_path
 from .log import console
 from .pipeline import RunOptions, run, write_report
 
@@ -38,9 +38,6 @@ def demo_config() -> PipelineConfig:
     two completed checks took 100 s of a 166 s demo on this CPU, and the check discarded them)."""
     conf = preset("fast")
     replace_path(conf, "depth.max_image_size", 0)
-    default = SelfSupConfig()
-    for name in ("steps", "max_minutes"):  # the preset's explicit steps would bypass the sizing
-        replace_path(conf, f"selfsup.{name}", getattr(default, name))
     return conf
 
 

@@ -178,10 +178,8 @@ def _selfsupervise(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunO
         if not plan.skip:
             why = (f"depth + fusion estimated at {plan.rest_s:.0f} s" if plan.rest_s > 0
                    else "selfsup.steps set")
-            plain = (", no pseudo-labels (their labelling does not fit)"
-                     if plan.pseudo_rounds < conf.selfsup.pseudo_rounds else "")
             logger.info(f"adaptation sized to the scene: ≤ {plan.steps} steps of {plan.width}x{plan.height}, "
-                        f"≤ {plan.budget_s:.0f} s ({why}), validated after {plan.val_every} steps{plain}")
+                        f"≤ {plan.budget_s:.0f} s ({why}), validated after {plan.val_every} steps")
     selfsup.main(conf, ws.root, overwrite=opts.overwrite, executor=opts.executor or conf.executor, plan=plan)
 
 

@@ -346,17 +346,20 @@ def complete_view(store, i: int, sources: list[int], fusion: FusionConfig, conf:
                                                  "refined": refined, "pixels": int(depth.size)}
 
 
+def sources_among(scene: Scene, views: list[int], num: int) -> dict[int, list[int]]:
+    """Each of ``views`` → those of its first ``num`` sources that are among ``views``."""
+    have = set(views)
+    return {i: [s for s in scene.views[i].sources[:num] if s in have and s != i] for i in views}
+
+
 def complete_views(store, views: list[int], fusion: FusionConfig, conf: PlanesConfig,
                    refine: RefineConfig | None = None) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """Each of ``views`` completed (``complete_view``) from the maps of its first ``fusion.num_sources``
     sources among ``views`` → {view: (depth (H, W), confidence (H, W))}; every pass reads the store's
     network maps (none is replaced here), a view without such sources is left out."""
-    have, out = set(views), {}
-    for i in views:
-        sources = [s for s in store.scene.views[i].sources[:fusion.num_sources] if s in have and s != i]
-        if sources:
-            out[i] = complete_view(store, i, sources, fusion, conf, refine)[:2]
-    return out
+    return {i: complete_view(store, i, sources, fusion, conf, refine)[:2]
+            for i, sources in sources_among(store.scene, views, fusion.num_sources).items() if sources}
+
 
 def _settings(conf: PlanesConfig, fusion: FusionConfig, refine: RefineConfig | None) -> dict:
     return {"planes": dataclasses.asdict(conf), "fusion": dataclasses.asdict(fusion),

@@ -92,12 +92,6 @@ def depth_pass(conf: PipelineConfig, ws: Workspace, scene: Scene, model: torch.n
     return done
 
 
-def labelled_sources(scene: Scene, done: list[int], num: int) -> dict[int, list[int]]:
-    """Each view of ``done`` → its first ``num`` sources that have a labelling map."""
-    have = set(done)
-    return {i: [s for s in scene.views[i].sources[:num] if s in have and s != i] for i in done}
-
-
 def complete_maps(conf: PipelineConfig, maps: Workspace, scene: Scene, done: list[int]) -> None:
     """The depth stage's last pass on the labelling maps (``selfsup.pseudo_complete``): planes, sky
     and refinement (``depth.planes``, ``depth.refine``) of every view in ``done``, all computed from
@@ -120,6 +114,7 @@ def fused_labels(conf: PipelineConfig, ws: Workspace, scene: Scene, done: list[i
                  ) -> dict[int, tuple[np.ndarray, np.ndarray]]:
     """View → (fused depth (h, w), weight (h, w)) of the pixels fusion keeps."""
     from .fusion import MapStore, validated_depth
+    from .planes import sources_among
 
     sc = conf.selfsup
     fconf = dataclasses.replace(conf.fusion, min_consistent_views=sc.pseudo_min_views, merge=False,
@@ -127,7 +122,7 @@ def fused_labels(conf: PipelineConfig, ws: Workspace, scene: Scene, done: list[i
     store = MapStore(LabelMaps(ws.root), scene, capacity=fconf.num_sources + 2,
                      normal_radius=fconf.normal_radius)
     out = {}
-    for i, sources in labelled_sources(scene, done, fconf.num_sources).items():
+    for i, sources in sources_among(scene, done, fconf.num_sources).items():
         d, views = validated_depth(store, i, sources, fconf)
         out[i] = (d, support_weight(views))
     return out

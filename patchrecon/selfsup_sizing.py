@@ -44,7 +44,7 @@ fp32) per second of one depth-inference pixel-view (module docstring: 7.8 s / 12
 FUSE_S_PER_MPIX = 2.9
 """Fusion seconds per megapixel of depth map (1.77 s for 8 maps of 320×240, 10 sources)."""
 STEPS_PER_VIEW = 5
-"""Planned steps per view (8 views → 40 steps: the measured gain of ``SelfSupConfig.pseudo_rounds``)."""
+"""Planned steps per view (8 views → 40 steps: the steps of the measured gains in the model card)."""
 MAX_STEPS = 300
 CROPS = ((256, 320), (224, 288), (192, 256), (160, 224), (128, 160))
 """Crop (height, width) candidates, largest first; the first that fits the images and lets the
