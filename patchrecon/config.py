@@ -292,6 +292,10 @@ class SelfSupConfig:
     seed 991 +0.0042 / −0.0047, training seed 1 +0.0125 / −0.0012 (weak F@2 0.592 → 0.557 / 0.582).
     With the former 1.5 % replacement, unvalidated, it gained +0.012 (931) / +0.013 (991) within 1 %
     over no adaptation, the photometric adaptation +0.004 / +0.005."""
+    pseudo_teacher: str = "start"
+    """Whose depth round 1 labels: 'start' (the start network) or 'adapted' (a photometric round first:
+    the ``steps`` are split over 1 + ``pseudo_rounds`` rounds, round 1 adapts without labels and its
+    student labels round 2). With validation, every round ends with a check."""
     pseudo_min_views: int = 3
     """N2 of the fusion test that confirms a pixel as a pseudo-label (0: fusion's per-pixel rule,
     ``fusion.rule``); the other thresholds are ``fusion``'s but for ``pseudo_max_depth_error``.
@@ -327,7 +331,8 @@ class SelfSupConfig:
     weights; no gain at the first check → the start weights are kept (``discarded`` says why).
     Local runs only."""
     val_every: int = 0
-    """Steps between validations (0: one check, after the last step: keep the adaptation or not)."""
+    """Steps between validations, counted from each round's start (0: one check per round, after its last
+    step: keep the adaptation or not)."""
     val_views: int = 1
     """Validation views (evenly spread) whose confirmed share is measured, each with 3 sources (a check
     is a completed depth pass of these and their sources). One view was enough: held-out seed 991, the

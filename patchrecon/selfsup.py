@@ -11,7 +11,9 @@ minimising what the network learnt to minimise (``checkpoint_objective``).
 Pseudo-label self-training (``pseudo_rounds`` = R > 0): the steps are split into R rounds; each
 round first labels the scene with the network as it is (``pseudo.make_labels``: fusion-confirmed
 depths and SfM points → ``WS/pseudo/``), then adapts with the labels' term (``loss.w_pseudo``) added.
-Round 1's labels come from the start network (the teacher), round r + 1's from round r's student.
+Round 1's labels come from the start network (the teacher), round r + 1's from round r's student;
+with ``pseudo_teacher='adapted'`` a photometric round comes first (the steps are split over
+1 + R rounds), so the first labels come from the photometrically adapted network.
 
 The loss before and after is the mean unsupervised loss (no pseudo-label term) over ``eval_views``
 fixed views (evenly spread, centred crops), network in eval mode. An interrupted run continues from
@@ -27,7 +29,7 @@ time is agreed by all ranks. Pseudo-label rounds and the validation run only loc
 adaptation goes without them, saying so).
 
 Validation (``validate``, on by default, local runs; `run` sizes it with ``auto_size``, see
-``selfsup_sizing``): every ``val_every`` steps (by default once, after the last step), the share of
+``selfsup_sizing``): every ``val_every`` steps of a round (by default once, after its last step), the share of
 a view's pixels that fusion's consistency test confirms after the depth stage's planes pass and
 refinement (``selfsup_validation``); the adaptation stops after ``val_patience`` checks without gain
 and keeps the best weights. When no check beats the start weights (or the first check does not),
@@ -52,7 +54,7 @@ from .errors import PatchreconError
 from .executor import SOLO, Executor, Group, open_executor
 from .log import logger
 from .runtime import load_weights
-from .selfsup_sizing import Plan, check_every
+from .selfsup_sizing import Plan, adaptation_rounds, check_every
 from .selfsup_sizing import apply as apply_plan
 from .train import (
     Budget,
@@ -83,18 +85,6 @@ def eval_items(n: int, k: int) -> list[int]:
     if k <= 0 or k >= n:
         return list(range(n))
     return [int(round(x)) for x in np.linspace(0, n - 1, k)]
-
-
-def round_bounds(steps: int, rounds: int) -> list[tuple[int, int]]:
-    """The [start, stop) steps of each round: ``steps`` split evenly (one round when rounds ≤ 0).
-
-    Example:
-        >>> round_bounds(10, 0), round_bounds(10, 2), round_bounds(5, 2)
-        ([(0, 10)], [(0, 5), (5, 10)], [(0, 2), (2, 5)])
-    """
-    n = max(1, rounds)
-    cuts = [round(steps * k / n) for k in range(n + 1)]
-    return list(zip(cuts[:-1], cuts[1:], strict=True))
 
 
 def _trainer(conf: PipelineConfig, ws: Workspace) -> tuple[Trainer, str]:
@@ -332,9 +322,9 @@ class _Adaptation:
         if self.group.rank == 0:
             save_state(self.partial, self.t, self.conf, step, self.budget.elapsed(), **self.extra)
 
-    def labels(self, r: int, start: int) -> tuple[dict | None, dict]:
-        """Round ``r``'s pseudo-labels as the dataset wants them (None without self-training)."""
-        if self.conf.selfsup.pseudo_rounds <= 0:
+    def labels(self, r: int, start: int, labelled: bool) -> tuple[dict | None, dict]:
+        """Round ``r``'s pseudo-labels as the dataset wants them (None for a photometric round)."""
+        if not labelled:
             return None, {}
         from .pseudo import label_settings, make_labels
 
@@ -345,31 +335,33 @@ class _Adaptation:
     def run(self) -> tuple[int, dict, list[dict]]:
         """Every round from the resumed step on → (step reached, last terms, label summaries)."""
         sc, step, terms, rounds = self.conf.selfsup, self.start, {}, []
-        for r, (a, b) in enumerate(round_bounds(sc.steps, sc.pseudo_rounds), start=1):
+        plan = adaptation_rounds(sc.steps, sc.pseudo_rounds, sc.pseudo_teacher)
+        for r, (a, b, labelled) in enumerate(plan, start=1):
             if step >= b:
                 continue
             if self.budget.exhausted() or self.verdict:
                 break
-            pseudo, summary = self.labels(r, a)
+            pseudo, summary = self.labels(r, a, labelled)
             rounds += [summary] if summary else []
             dataset = MVSDataset([self.scene], *self.args, pseudo=pseudo)
-            label = f"adapt {r}/{sc.pseudo_rounds}" if sc.pseudo_rounds > 0 else "adapt"
+            label = f"adapt {r}/{len(plan)}" if len(plan) > 1 else "adapt"
             batches = StepBatches(dataset, 1, self.conf.train.seed + self.group.rank)
-            step, terms = self.steps(batches, step, b, label)
+            step, terms = self.steps(batches, a, step, b, label)
         return step, terms, rounds
 
-    def steps(self, batches: StepBatches, step: int, stop: int, label: str) -> tuple[int, dict]:
-        """``run_steps`` up to ``stop`` in pieces that end at the validation steps."""
+    def steps(self, batches: StepBatches, first: int, step: int, stop: int, label: str) -> tuple[int, dict]:
+        """``run_steps`` of the round [``first``, ``stop``) from ``step`` on, in pieces that end at its
+        validation steps (every ``val_every`` steps from its start, by default once: at its end)."""
         sc = self.conf.selfsup
-        every = (sc.val_every or check_every(sc.steps)) if self.stop is not None else 0
+        every = (sc.val_every or check_every(stop - first)) if self.stop is not None else 0
         terms = {}
         while step < stop and not self.verdict:
-            end = min(stop, (step // every + 1) * every) if every > 0 else stop
+            end = min(stop, first + ((step - first) // every + 1) * every) if every > 0 else stop
             step, terms = run_steps(self.t, batches, step, end, self.budget, self.log, self.checkpoint, label,
                                     sc.checkpoint_every)
             if step < end:  # the time budget
                 break
-            if every > 0 and step % every == 0:
+            if every > 0:
                 self.validate(step)
         return step, terms
 

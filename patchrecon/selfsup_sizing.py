@@ -30,6 +30,7 @@ from dataclasses import dataclass
 from functools import partial as bind
 
 from .config import PipelineConfig, SelfSupConfig
+from .errors import PatchreconError
 from .log import logger
 from .selfsup_validation import VAL_SOURCES
 from .workspace import Workspace
@@ -89,13 +90,41 @@ def check_every(steps: int) -> int:
     return max(5, math.ceil(steps / CHECKS))
 
 
+def round_bounds(steps: int, rounds: int) -> list[tuple[int, int]]:
+    """The [start, stop) steps of each round: ``steps`` split evenly (one round when rounds ≤ 0).
+
+    Example:
+        >>> round_bounds(10, 0), round_bounds(10, 2), round_bounds(5, 2)
+        ([(0, 10)], [(0, 5), (5, 10)], [(0, 2), (2, 5)])
+    """
+    n = max(1, rounds)
+    cuts = [round(steps * k / n) for k in range(n + 1)]
+    return list(zip(cuts[:-1], cuts[1:], strict=True))
+
+
+def adaptation_rounds(steps: int, pseudo_rounds: int, teacher: str = "start") -> list[tuple[int, int, bool]]:
+    """The rounds of an adaptation: [start, stop) steps and whether the round trains on pseudo-labels.
+    ``teacher`` 'start': ``pseudo_rounds`` labelled rounds; 'adapted': a photometric round first, then
+    the labelled ones (the steps are split over them all).
+
+    Example:
+        >>> adaptation_rounds(40, 0), adaptation_rounds(40, 1), adaptation_rounds(80, 1, "adapted")
+        ([(0, 40, False)], [(0, 40, True)], [(0, 40, False), (40, 80, True)])
+    """
+    if teacher not in ("start", "adapted"):
+        raise PatchreconError(f"selfsup.pseudo_teacher must be 'start' or 'adapted', got '{teacher}'")
+    first = pseudo_rounds > 0 and teacher == "adapted"
+    bounds = round_bounds(steps, pseudo_rounds + first)
+    return [(a, b, pseudo_rounds > 0 and not (first and r == 0)) for r, (a, b) in enumerate(bounds)]
+
+
 def crop_fits(image_hw: tuple[int, int], crop: tuple[int, int]) -> bool:
     return crop[0] <= image_hw[0] and crop[1] <= image_hw[1]
 
 
 def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, depth_px: int,
                     n1: int = 5, sources: int = 4, share: float = 1 / 3, min_steps: int = 20,
-                    val_views: int = 0, label_passes: int = 0) -> Plan:
+                    val_views: int = 0, label_passes: int = 0, rounds: int = 1) -> Plan:
     """The rule: ``n_views`` views whose adaptation images are ``image_hw`` (h, w), one depth view
     of ``depth_px`` pixels with ``n1`` views taking ``view_s`` seconds.
 
@@ -103,10 +132,10 @@ def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, dept
     clip(STEPS_PER_VIEW · n_views, min_steps, MAX_STEPS) on the largest crop of ``CROPS`` inside the
     images whose steps fit (step = STEP_COST · view_s · 2(1 + sources) · crop px / (n1 · depth_px)),
     else the steps the smallest crop affords; fewer than ``min_steps`` → ``skip``. The budget first
-    pays the fixed passes: the validation's two checks (start weights, last step) of ``val_views``
-    views and their sources, and ``label_passes`` pseudo-labelling passes over every view, each a
-    completed depth view (``COMPLETED_VIEW`` · ``view_s``). The plan's ``pseudo_rounds`` is
-    ``label_passes``.
+    pays the fixed passes: the validation's checks (start weights, the end of each of ``rounds``) of
+    ``val_views`` views and their sources, and ``label_passes`` pseudo-labelling passes over every
+    view, each a completed depth view (``COMPLETED_VIEW`` · ``view_s``). The plan's ``pseudo_rounds``
+    is ``label_passes``.
 
     Example:
         >>> p = size_adaptation(8, (240, 320), 2.0, 320 * 240)
@@ -117,11 +146,13 @@ def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, dept
         ('', 46, (128, 160), 46)
         >>> size_adaptation(100, (480, 640), 8.0, 640 * 480, val_views=1).steps  # two checks of 4 views
         31
+        >>> size_adaptation(100, (480, 640), 8.0, 640 * 480, val_views=1, rounds=2).steps  # and a third
+        23
     """
     rest = n_views * (view_s + FUSE_S_PER_MPIX * depth_px / 1e6)
     budget = share * rest
     checked = min(n_views, val_views * (1 + VAL_SOURCES))
-    fixed = COMPLETED_VIEW * view_s * (2 * checked + label_passes * n_views)
+    fixed = COMPLETED_VIEW * view_s * ((1 + max(rounds, 1)) * checked + label_passes * n_views)
     want = min(MAX_STEPS, max(min_steps, STEPS_PER_VIEW * n_views))
     fitting = [c for c in CROPS if crop_fits(image_hw, c)] or [CROPS[-1]]
 
@@ -203,7 +234,8 @@ def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time)
         share = 60 * sc.max_minutes / max(n * (view_s + FUSE_S_PER_MPIX * px / 1e6), 1e-9)
     size = bind(size_adaptation, n, hw, view_s, px, conf.depth.num_views, conf.train.num_sources, share,
                 sc.min_steps, sc.val_views)
-    plan = size(max(sc.pseudo_rounds, 0))
+    rounds = len(adaptation_rounds(1, max(sc.pseudo_rounds, 0), sc.pseudo_teacher))
+    plan = size(max(sc.pseudo_rounds, 0), rounds)
     if plan.skip and sc.pseudo_rounds > 0:  # the labelling passes do not fit: photometric alone, if that does
         plain = size(0)
         if not plain.skip:

@@ -196,10 +196,17 @@ class CsvLog:
                 w.writerows(rows)
 
     def write(self, row: dict) -> None:
+        """Append ``row``; a term the log has no column for yet (a pseudo-label round after a
+        photometric one) widens it, the earlier rows left empty there."""
         if self.columns is None:
             head = ["step", "epoch", "lr", "seconds"]
             self.columns = head + sorted(k for k in row if k not in head)
             self._rewrite([])
+        elif new := sorted(k for k in row if k not in self.columns):
+            with open(self.path, newline="") as f:
+                rows = list(csv.DictReader(f))
+            self.columns += new
+            self._rewrite(rows)
         with open(self.path, "a", newline="") as f:
             csv.DictWriter(f, self.columns, extrasaction="ignore").writerow(row)
 

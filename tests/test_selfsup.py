@@ -13,9 +13,10 @@ import numpy as np
 import pytest
 import torch
 
-from patchrecon import pseudo, selfsup
+from patchrecon import pseudo, selfsup, selfsup_sizing
 from patchrecon.config import LossConfig, PipelineConfig
 from patchrecon.data import MVSDataset, read_workspace
+from patchrecon.errors import PatchreconError
 from patchrecon.io.pfm import read_pfm
 from patchrecon.losses.pseudo import pseudo_loss
 from patchrecon.losses.total import UnsupervisedLoss
@@ -296,6 +297,31 @@ def test_an_interrupted_self_training_continues_with_the_next_round(tmp_path: Pa
         assert [int(r["step"]) for r in csv.DictReader(f)] == [0, 1, 2, 3]
     s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
     assert [r["round"] for r in s["pseudo_rounds"]] == [2]
+
+
+def test_an_adapted_teacher_labels_after_a_photometric_round_and_each_round_is_checked(
+        tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
+    from patchrecon.selfsup_validation import Validation
+    from tests.test_selfsup_sizing import _plateau
+
+    ws = make_plane_scene(tmp_path / "ws", n_views=3, sources=True)
+    start = _start(tmp_path / "start.pt")
+    conf = _adapt_conf(4, start)
+    sc = conf.selfsup
+    sc.pseudo_rounds, sc.pseudo_teacher, sc.eval_views, sc.validate = 1, "adapted", 1, True
+    monkeypatch.setattr(Validation, "__call__", _plateau([0.2, 0.3, 0.35]))
+    selfsup.main(conf, ws)
+    s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
+    assert [v[0] for v in s["validation"]] == [0, 2, 4] and s["kept_step"] == 4, s  # a check per round
+    assert [r["round"] for r in s["pseudo_rounds"]] == [2]
+    meta = json.loads((ws / "pseudo" / "labels.json").read_text())
+    assert (meta["round"], meta["step"]) == (2, 2)  # labelled by the photometric round's student
+    with open(ws / "logs" / "selfsup_log.csv", newline="") as f:
+        rows = list(csv.DictReader(f))
+    assert [int(r["step"]) for r in rows] == [0, 1, 2, 3]
+    assert [r["pseudo"] != "" for r in rows] == [False, False, True, True]  # the term from round 2 on
+    with pytest.raises(PatchreconError, match="pseudo_teacher"):
+        selfsup_sizing.adaptation_rounds(4, 1, "teacher")
 
 
 # -- the objective adaptation minimises ---------------------------------------------------------
