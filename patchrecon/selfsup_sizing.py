@@ -124,12 +124,13 @@ def crop_fits(image_hw: tuple[int, int], crop: tuple[int, int]) -> bool:
 
 def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, depth_px: int,
                     n1: int = 5, sources: int = 4, share: float = 1 / 3, min_steps: int = 20,
-                    val_views: int = 0, label_passes: int = 0, rounds: int = 1) -> Plan:
+                    val_views: int = 0, label_passes: int = 0, rounds: int = 1,
+                    crops: tuple[tuple[int, int], ...] = CROPS) -> Plan:
     """The rule: ``n_views`` views whose adaptation images are ``image_hw`` (h, w), one depth view
     of ``depth_px`` pixels with ``n1`` views taking ``view_s`` seconds.
 
     rest = n_views · (view_s + FUSE_S_PER_MPIX · depth_px / 1e6); budget = share · rest; steps =
-    clip(STEPS_PER_VIEW · n_views, min_steps, MAX_STEPS) on the largest crop of ``CROPS`` inside the
+    clip(STEPS_PER_VIEW · n_views, min_steps, MAX_STEPS) on the largest crop of ``crops`` inside the
     images whose steps fit (step = STEP_COST · view_s · 2(1 + sources) · crop px / (n1 · depth_px)),
     else the steps the smallest crop affords; fewer than ``min_steps`` → ``skip``. The budget first
     pays the fixed passes: the validation's checks (start weights, the end of each of ``rounds``) of
@@ -154,7 +155,7 @@ def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, dept
     checked = min(n_views, val_views * (1 + VAL_SOURCES))
     fixed = COMPLETED_VIEW * view_s * ((1 + max(rounds, 1)) * checked + label_passes * n_views)
     want = min(MAX_STEPS, max(min_steps, STEPS_PER_VIEW * n_views))
-    fitting = [c for c in CROPS if crop_fits(image_hw, c)] or [CROPS[-1]]
+    fitting = [c for c in crops if crop_fits(image_hw, c)] or [crops[-1]]
 
     def step_s(crop: tuple[int, int]) -> float:
         return STEP_COST * view_s * 2 * (1 + sources) * crop[0] * crop[1] / (n1 * max(depth_px, 1))
@@ -232,8 +233,9 @@ def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time)
     share = sc.budget_share
     if explicit(sc, "max_minutes"):  # the user's time: share of nothing, all of theirs
         share = 60 * sc.max_minutes / max(n * (view_s + FUSE_S_PER_MPIX * px / 1e6), 1e-9)
+    crops = ((sc.height, sc.width),) if explicit(sc, "height", "width") else CROPS  # the user's crop
     size = bind(size_adaptation, n, hw, view_s, px, conf.depth.num_views, conf.train.num_sources, share,
-                sc.min_steps, sc.val_views)
+                sc.min_steps, sc.val_views, crops=crops)
     rounds = len(adaptation_rounds(1, max(sc.pseudo_rounds, 0), sc.pseudo_teacher))
     plan = size(max(sc.pseudo_rounds, 0), rounds)
     if plan.skip and sc.pseudo_rounds > 0:  # the labelling passes do not fit: photometric alone, if that does
@@ -241,8 +243,6 @@ def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time)
         if not plain.skip:
             logger.info(f"self-supervision without pseudo-labels: with their labelling, {plan.skip}")
             plan = plain
-    if explicit(sc, "height", "width"):
-        plan.height, plan.width = sc.height, sc.width
     plan.val_every, plan.calibrate_s = sc.val_every or plan.val_every, calibrate_s
     return plan
 

@@ -90,6 +90,18 @@ def test_plan_for_sizes_only_what_the_user_left_at_its_default(tmp_path: Path) -
     assert sc.validate and (sc.steps, sc.height, sc.width, sc.val_every) == (7, 64, 96, 7)
 
 
+def test_an_explicit_crop_is_the_crop_the_steps_are_sized_for(tmp_path: Path) -> None:
+    ws = Workspace(make_plane_scene(tmp_path / "ws", n_views=4, width=320, height=256))
+    conf = PipelineConfig()
+    conf.selfsup.max_minutes = 1.0
+    chosen = sz.plan_for(conf, ws, lambda c, w: (1.0, 640 * 480))
+    assert not chosen.skip and chosen.steps == 20 and (chosen.height, chosen.width) == (192, 256)
+    conf.selfsup.height, conf.selfsup.width = 224, 288  # 20 of its steps (2.5 s) overrun the budget
+    mine = sz.plan_for(conf, ws, lambda c, w: (1.0, 640 * 480))
+    assert (mine.height, mine.width) == (224, 288) and mine.step_s > chosen.step_s
+    assert mine.steps == 19 and mine.skip and mine.steps * mine.step_s <= mine.budget_s
+
+
 def test_the_demo_leaves_its_adaptation_to_the_sizing_which_skips_it_on_its_scene(tmp_path: Path) -> None:
     """`make demo` adapts as `run` would: not fixed steps (its 20 steps and their two completed checks
     cost 100 s of its 166 s on this CPU, and the check discarded them)."""
