@@ -288,14 +288,21 @@ class SelfSupConfig:
     held-out synthetic scenes (8 presets, 8 views 320×240, 40 steps of 128×160, the checkpoint's
     objective, validated), one completed round over the photometric adaptation, depth within 1 % /
     F@2: seed 931 (chose) +0.0008 / −0.0033 (``loss.pseudo_beta`` 0.003: +0.0004 / −0.0036; ``lr``
-    1e-4: −0.0020 / −0.0062; ``loss.w_pseudo`` 0.3: −0.0029 / −0.0055);
+    1e-4: −0.0020 / −0.0062; ``loss.w_pseudo`` 0.3: −0.0029 / −0.0055; no labels on blank regions:
+    −0.0013 / −0.0007; ``train.freeze`` [features]: −0.0015 / −0.0081; ``pseudo_teacher``);
     seed 991 +0.0042 / −0.0047, training seed 1 +0.0125 / −0.0012 (weak F@2 0.592 → 0.557 / 0.582).
     With the former 1.5 % replacement, unvalidated, it gained +0.012 (931) / +0.013 (991) within 1 %
     over no adaptation, the photometric adaptation +0.004 / +0.005."""
     pseudo_teacher: str = "start"
     """Whose depth round 1 labels: 'start' (the start network) or 'adapted' (a photometric round first:
     the ``steps`` are split over 1 + ``pseudo_rounds`` rounds, round 1 adapts without labels and its
-    student labels round 2). With validation, every round ends with a check."""
+    student labels round 2). With validation, every round ends with a check (a discarded first round
+    ends the adaptation). Measured as 80 steps (40 photometric + 40 labelled, checks at 40 and 80)
+    against the photometric 40, held-out 8 presets, depth within 1 % / weak / F@2: seed 931 (chose)
+    +0.0046 / +0.0112 / +0.0060 (2 presets changed: the round was kept on lighting and facade_weak),
+    while 80 photometric steps with the same checks gave −0.0007 / 0 / −0.0018; seed 991 −0.0005 /
+    −0.0016 / −0.0005 (kept on 2 presets), training seed 1 ±0 (kept on none): no gain on the report
+    seed, so 'start' stays."""
     pseudo_min_views: int = 3
     """N2 of the fusion test that confirms a pixel as a pseudo-label (0: fusion's per-pixel rule,
     ``fusion.rule``); the other thresholds are ``fusion``'s but for ``pseudo_max_depth_error``.
