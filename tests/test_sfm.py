@@ -359,6 +359,20 @@ def test_known_cameras_are_rescaled_to_the_photos_or_refused(scene):
         fit_cameras_to_photos(rec, photos)
 
 
+def test_a_sparse_model_of_other_images_is_refused_in_one_line(scene, tmp_path):
+    """An undistorted model (a workspace's sparse/: PINHOLE crops) given with the original photos made
+    pycolmap's undistortion abort the process; now its cameras are checked against the photos first."""
+    root, _ = scene
+    rec = read_model(root / "gt_colmap")
+    for cam in rec.cameras.values():
+        cam.rescale(314, 229)  # a crop of 320x240: another aspect ratio
+    (tmp_path / "crop").mkdir()
+    rec.write(str(tmp_path / "crop"))
+    said = r"camera in the SfM model of view\d+.png is 314x229 but the photo is 320x240: .*images/"
+    with pytest.raises(PatchreconError, match=said):
+        sfm.main(fast_conf(), root / "images", tmp_path / "o", sparse=tmp_path / "crop")
+
+
 def test_cameras_and_sparse_together_is_an_error(scene, tmp_path):
     root, _ = scene
     with pytest.raises(PatchreconError, match="not both"):

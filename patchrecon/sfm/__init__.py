@@ -23,7 +23,7 @@ from ..log import logger
 from ..utils import timed
 from ..workspace import Workspace
 from . import steps
-from .known import load_model_for_photos, triangulate_known
+from .known import fit_cameras_to_photos, load_model_for_photos, triangulate_known
 from .photos import MIN_IMAGES, PhotoSet, collect_photos
 from .progress import StageProgress
 from .state import STAGE, SfMPaths, check_photos_outside, install_undistorted, prepare, run_key, sfm_paths
@@ -68,7 +68,9 @@ def _reconstruct(conf: SfMConfig, photos: PhotoSet, paths: SfMPaths, cameras: Pa
                  sparse: Path | None, progress: StageProgress) -> tuple[pycolmap.Reconstruction, dict]:
     """The model to undistort (saved to ``paths.model``) and how it was made ({mode, matcher, mapper})."""
     if sparse is not None:
-        rec, _ = load_model_for_photos(sparse, photos, "SfM model")
+        rec, posed = load_model_for_photos(sparse, photos, "SfM model")
+        # checked here: a mismatch made pycolmap's undistortion abort the process
+        fit_cameras_to_photos(rec, posed, "camera in the SfM model")
         write_model(rec, paths.model)
         return rec, {"mode": "sparse"}
     if cameras is not None:

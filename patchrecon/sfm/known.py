@@ -66,8 +66,9 @@ def _warn_unmatched(mapping: dict[str, str], model_names: list[str], photo_names
                        f"{', '.join(no_camera[:5])}")
 
 
-def fit_cameras_to_photos(rec: pycolmap.Reconstruction, photos: PhotoSet) -> None:
-    """Rescale known cameras to the photo sizes (same aspect ratio); a different shape is an error."""
+def fit_cameras_to_photos(rec: pycolmap.Reconstruction, photos: PhotoSet, what: str = "known camera") -> None:
+    """Rescale the model's cameras to the photo sizes (same aspect ratio); a different shape is an error
+    (``what`` names the camera in it)."""
     for im in rec.images.values():
         if im.name not in photos.sizes:
             continue
@@ -76,8 +77,9 @@ def fit_cameras_to_photos(rec: pycolmap.Reconstruction, photos: PhotoSet) -> Non
         if (cam.width, cam.height) == (w, h):
             continue
         if abs(cam.width / cam.height - w / h) > 1.0 / min(h, cam.height):
-            raise PatchreconError(f"the known camera of {im.name} is {cam.width}x{cam.height} but the photo "
-                                  f"is {w}x{h}: the cameras do not belong to these photos")
+            raise PatchreconError(f"the {what} of {im.name} is {cam.width}x{cam.height} but the photo is "
+                                  f"{w}x{h}: the cameras do not belong to these photos (an undistorted "
+                                  "model, e.g. a workspace's sparse/, belongs to that workspace's images/)")
         logger.debug(f"known camera {im.camera_id} rescaled {cam.width}x{cam.height} → {w}x{h}")
         cam.rescale(w, h)
 
