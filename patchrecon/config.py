@@ -518,7 +518,13 @@ class DepthConfig:
     weights: str = "adapted"
     """'adapted' (the workspace's adapted checkpoint, else 'default'), 'default', 'none' or a path."""
     bf16: bool = True
-    """bf16 autocast where supported (verified against fp32 in the model benchmark)."""
+    """bf16 autocast where supported (CUDA, CPUs with AMX/AVX-512-bf16): faster, less precise in
+    places. Measured against fp32 on a 2-core AMD EPYC with AVX-512-bf16: templeSR (the same SfM
+    model for both) SfM observations within 1 % of the depth 0.925 (bf16) / 0.949 (fp32), dinoSR (GT
+    cameras) 0.896 / 0.929 with 567k / 598k fused points, its depth stage 46 / 61 s (the whole run
+    106 / 122 s; one run each); the demo within 1 % 0.641 / 0.685, weak 0.622 / 0.670, but F@2 0.775 /
+    0.725; held-out synthetic seed 991 (8 presets, no adaptation) within 1 % 0.5908 / 0.5937, weak
+    0.375 / 0.373, F@2 0.4981 / 0.4978. On, since fp32 loses F@2 where it gains depth within 1 %."""
     device: str = "cpu"
     """'cpu' or 'cuda'."""
     keep_out_of_range: bool = False
