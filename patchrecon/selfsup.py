@@ -241,6 +241,7 @@ class _Adaptation:
     def __init__(self, conf: PipelineConfig, ws: Workspace, partial: Path, group: Group = SOLO) -> None:
         sc, tc = conf.selfsup, conf.train
         self.conf, self.ws, self.partial, self.group = conf, ws, partial, group
+        self.rounds = adaptation_rounds(sc.steps, sc.pseudo_rounds, sc.pseudo_teacher)  # (checked first)
         self.scene = read_workspace(ws.root)
         self.t, self.source = _trainer(conf, ws)
         self.start_state = _copy_state(self.t.model)
@@ -334,8 +335,7 @@ class _Adaptation:
 
     def run(self) -> tuple[int, dict, list[dict]]:
         """Every round from the resumed step on → (step reached, last terms, label summaries)."""
-        sc, step, terms, rounds = self.conf.selfsup, self.start, {}, []
-        plan = adaptation_rounds(sc.steps, sc.pseudo_rounds, sc.pseudo_teacher)
+        step, terms, rounds, plan = self.start, {}, [], self.rounds
         for r, (a, b, labelled) in enumerate(plan, start=1):
             if step >= b:
                 continue

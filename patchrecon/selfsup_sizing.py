@@ -236,7 +236,7 @@ def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time)
     crops = ((sc.height, sc.width),) if explicit(sc, "height", "width") else CROPS  # the user's crop
     size = bind(size_adaptation, n, hw, view_s, px, conf.depth.num_views, conf.train.num_sources, share,
                 sc.min_steps, sc.val_views, crops=crops)
-    rounds = len(adaptation_rounds(1, max(sc.pseudo_rounds, 0), sc.pseudo_teacher))
+    rounds = len(adaptation_rounds(sc.steps, max(sc.pseudo_rounds, 0), sc.pseudo_teacher))
     plan = size(max(sc.pseudo_rounds, 0), rounds)
     if plan.skip and sc.pseudo_rounds > 0:  # the labelling passes do not fit: photometric alone, if that does
         plain = size(0)

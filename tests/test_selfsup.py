@@ -322,6 +322,9 @@ def test_an_adapted_teacher_labels_after_a_photometric_round_and_each_round_is_c
     assert [r["pseudo"] != "" for r in rows] == [False, False, True, True]  # the term from round 2 on
     with pytest.raises(PatchreconError, match="pseudo_teacher"):
         selfsup_sizing.adaptation_rounds(4, 1, "teacher")
+    sc.pseudo_teacher = "teacher"  # refused before the start weights' evaluation and check
+    with pytest.raises(PatchreconError, match="pseudo_teacher"):
+        selfsup.main(conf, ws, overwrite=True)
 
 
 # -- the objective adaptation minimises ---------------------------------------------------------

@@ -80,7 +80,7 @@ def fit_cameras_to_photos(rec: pycolmap.Reconstruction, photos: PhotoSet, what: 
             raise PatchreconError(f"the {what} of {im.name} is {cam.width}x{cam.height} but the photo is "
                                   f"{w}x{h}: the cameras do not belong to these photos (an undistorted "
                                   "model, e.g. a workspace's sparse/, belongs to that workspace's images/)")
-        logger.debug(f"known camera {im.camera_id} rescaled {cam.width}x{cam.height} → {w}x{h}")
+        logger.debug(f"{what} {im.camera_id} rescaled {cam.width}x{cam.height} → {w}x{h}")
         cam.rescale(w, h)
 
 
