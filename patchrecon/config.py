@@ -500,6 +500,16 @@ class PlanesConfig:
     sky), facade 0.777 → 0.764."""
     iterations: int = 1000
     """RANSAC hypotheses per region."""
+    vote: bool = True
+    """After every view has its planes, each blank region takes the plane of another view's blank
+    region that agrees better with the other views' maps (``patchrecon.plane_vote``): RANSAC in one
+    view can take a wrong plane or none where the other views got the surface right."""
+    vote_min: float = 0.4
+    """Agreement a voted plane needs (``plane_vote.agreement``: the share of the region's (pixel,
+    source) pairs within ``fusion.max_depth_error`` of the source's map). Seed 931 (weak): true planes
+    0.4–0.66, wrong ones 0.01–0.08."""
+    vote_margin: float = 0.05
+    """... and by how much it must beat the region's own plane."""
     sky: bool = True
     """Regions that look like sky (at infinity) lose their depth."""
     sky_ratio: float = 0.5

@@ -17,14 +17,18 @@ white floor, a wall, plaster): fusion keeps little of it. Per view, after every 
    the region (``min_spread``), and the region does not reach the photo's top row (``skip_top``: the
    sky, whose far guesses the network makes consistently); the region's unconfirmed pixels take its
    depth (within the view's range);
-4. **sky** — a region that reaches the photo's top row and matches its two best sources better at
+4. **vote** (``depth.planes.vote``, ``patchrecon.plane_vote``) — once every view has its planes, a
+   blank region takes another view's plane of the same surface where that one agrees with the other
+   views' maps and its own does not (RANSAC in one view can take a wrong plane, or none);
+5. **sky** — a region that reaches the photo's top row and matches its two best sources better at
    infinity (the rotation-only homography K_j R_j R_iᵀ K_i⁻¹) than at its depth, by ``sky_ratio``
    and ``sky_margin``, loses its depth (0, confidence 0): the multi-view check alone lets the
    network's consistent far guesses into the cloud.
 
 Files: the network's maps are kept in ``depth/network/<stem>.{depth,conf}.pfm`` (the pass reads
 only those, so a rerun gives the same maps); ``depth/<stem>.*`` (PFM, preview, COLMAP maps) are
-rewritten; ``depth/planes.json`` records a finished pass and its settings. The depth stage removes a
+rewritten; ``depth/planes.json`` records a finished pass and its settings; step 1's maps wait for the vote in
+``depth/planes_step1/`` (one ``.npz`` per view, removed when the pass ends). The depth stage removes a
 view's kept maps before it writes the view (``forget_network_maps``): a view without them holds the
 network's map, which is kept, and the pass reruns for all views. With the pass off, the network's
 maps are put back.
@@ -54,6 +58,8 @@ SUPPORT_RADIUS = 3
 SKY_SOURCES = 2
 """Best sources the sky test compares against (median)."""
 RECORD = "planes.json"
+FILLS = "planes_step1"
+"""Folder of ``depth/`` where the pass keeps step 1's maps for the vote (removed when it ends)."""
 
 
 @dataclass(frozen=True)
@@ -182,6 +188,69 @@ def minor_spread(x: np.ndarray, y: np.ndarray) -> float:
     return float(np.sqrt(max(np.linalg.eigvalsh(np.cov(np.stack([x, y])))[0], 0.0)))
 
 
+def pixel_grid(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
+    """The planes' coordinates x = u / W, y = v / W of a map of ``shape`` (H, W), (H, W) float64 each."""
+    h, w = shape
+    return np.meshgrid(np.arange(w, dtype=np.float64) / w, np.arange(h, dtype=np.float64) / w)
+
+
+def region_planes(support: np.ndarray, labels: np.ndarray, conf: PlanesConfig, rng: np.random.Generator,
+                  blank: np.ndarray, reach: np.ndarray) -> dict[int, np.ndarray]:
+    """The accepted plane (a, b, c) of every region of ``labels`` (H, W) that one fits, from the confirmed
+    depth ``support`` (H, W) (0 elsewhere) within 3 px of it; a ``blank`` region (bool per label) only
+    from the support on its edge band and at most ``support_reach`` px inside (``reach`` (H, W))."""
+    x, y = pixel_grid(labels.shape)
+    near, seed, out = grown(labels), int(rng.integers(2**31)), {}
+    for r in np.unique(labels[labels > 0]):
+        region_rng = np.random.default_rng((seed, int(r)))  # one region's draws do not move another's
+        sup = (near == r) & (support > 0)
+        if blank[r]:
+            sup &= reach
+        if sup.sum() < conf.min_support:
+            continue
+        region = labels == r
+        if conf.skip_top and region[0].any():
+            continue
+        fit = fit_plane(x[sup], y[sup], 1.0 / support[sup].astype(np.float64), conf, region_rng)
+        if fit is None or fit[1].mean() < conf.min_inliers:
+            continue
+        plane, inliers = fit
+        spread = minor_spread(x[sup][inliers], y[sup][inliers])
+        if spread < conf.min_spread * minor_spread(x[region], y[region]):
+            continue  # support along a line (one edge of a strip) leaves the plane's tilt free
+        out[int(r)] = plane
+    return out
+
+
+def fill_region(out: np.ndarray, filled: np.ndarray, plane: np.ndarray, region: np.ndarray,
+                support: np.ndarray, deep: np.ndarray | None, conf: PlanesConfig,
+                bounds: tuple[float, float]) -> None:
+    """Give the unconfirmed pixels of ``region`` (H, W) bool the depth of ``plane``, in ``out`` (H, W)
+    and marked in ``filled`` (H, W), both in place; ``deep`` (blank regions: the confirmed pixels deeper
+    inside than ``support_reach``): those of them off the plane by more than ``deep_tolerance`` too."""
+    x, y = pixel_grid(region.shape)
+    target = region & (support <= 0)
+    if deep is not None:  # the confirmed guesses the plane did not rest on, where they are off it
+        deep = region & deep
+        q = plane[0] * x[deep] + plane[1] * y[deep] + plane[2]
+        target[deep] = np.abs(q * support[deep] - 1) > conf.deep_tolerance
+    q = plane[0] * x[target] + plane[1] * y[target] + plane[2]
+    d = 1.0 / np.maximum(q, 1e-12)
+    ok = (q > 0) & (d >= bounds[0]) & (d <= bounds[1])
+    idx = np.flatnonzero(target.ravel())[ok]
+    out.ravel()[idx] = d[ok]
+    filled.ravel()[idx] = True
+
+
+def region_masks(labels: np.ndarray, conf: PlanesConfig, grey: np.ndarray | None
+                 ) -> tuple[np.ndarray, np.ndarray]:
+    """(blank (labels.max() + 1,) bool: ``blank_regions`` of the photo ``grey``, every region when None;
+    reach (H, W) bool: ``edge_reach`` at ``support_reach``)."""
+    blank = (blank_regions(grey, labels, conf.blank_std) if grey is not None
+             else np.ones(int(labels.max()) + 1, bool))
+    return blank, edge_reach(labels, conf.support_reach)
+
+
 def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf: PlanesConfig,
                rng: np.random.Generator, bounds: tuple[float, float],
                grey: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
@@ -190,42 +259,11 @@ def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf:
     A blank region (``blank_regions`` of the photo ``grey`` (H, W); every region when None) takes its
     plane from the support on its edge band and at most ``support_reach`` px inside, and the plane
     also replaces its confirmed depths deeper inside that are off it by more than ``tolerance``."""
-    h, w = depth.shape
-    x, y = np.meshgrid(np.arange(w, dtype=np.float64) / w, np.arange(h, dtype=np.float64) / w)
-    out, filled = depth.copy(), np.zeros((h, w), bool)
-    near = grown(labels)
-    reach = edge_reach(labels, conf.support_reach)
-    blank = (blank_regions(grey, labels, conf.blank_std) if grey is not None
-             else np.ones(int(labels.max()) + 1, bool))
-    seed = int(rng.integers(2**31))
-    for r in np.unique(labels[labels > 0]):
-        region_rng = np.random.default_rng((seed, int(r)))  # one region's draws do not move another's
-        sup = (near == r) & (support > 0)
-        if blank[r]:
-            sup &= reach
-        if sup.sum() < conf.min_support:
-            continue
-        fit = fit_plane(x[sup], y[sup], 1.0 / support[sup].astype(np.float64), conf, region_rng)
-        if fit is None or fit[1].mean() < conf.min_inliers:
-            continue
-        plane, inliers = fit
-        region = labels == r
-        if conf.skip_top and region[0].any():
-            continue
-        spread = minor_spread(x[sup][inliers], y[sup][inliers])
-        if spread < conf.min_spread * minor_spread(x[region], y[region]):
-            continue  # support along a line (one edge of a strip) leaves the plane's tilt free
-        target = region & (support <= 0)
-        if blank[r]:  # the confirmed guesses the plane did not rest on, where they are off it
-            deep = region & (support > 0) & ~reach
-            q = plane[0] * x[deep] + plane[1] * y[deep] + plane[2]
-            target[deep] = np.abs(q * support[deep] - 1) > conf.deep_tolerance
-        q = plane[0] * x[target] + plane[1] * y[target] + plane[2]
-        d = 1.0 / np.maximum(q, 1e-12)
-        ok = (q > 0) & (d >= bounds[0]) & (d <= bounds[1])
-        idx = np.flatnonzero(target.ravel())[ok]
-        out.ravel()[idx] = d[ok]
-        filled.ravel()[idx] = True
+    blank, reach = region_masks(labels, conf, grey)
+    out, filled = depth.copy(), np.zeros(depth.shape, bool)
+    for r, plane in region_planes(support, labels, conf, rng, blank, reach).items():
+        fill_region(out, filled, plane, labels == r, support, (support > 0) & ~reach if blank[r] else None,
+                    conf, bounds)
     return out, filled
 
 
@@ -315,26 +353,114 @@ def sky_labels(store, i: int, sources: list[int], labels: np.ndarray, depth: np.
 # one view, the workspace
 
 
-def complete_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: PlanesConfig,
-                  refine: RefineConfig | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
-    """View ``i``'s network depth with its planes filled in, its sky removed and its other textured
-    pixels refined (``patchrecon.refine``) → (depth (H, W), confidence (H, W), counts). ``store``: a
-    MapStore over the network's maps."""
+@dataclass
+class ViewFill:
+    """Step 1 of the pass on one view: its regions, their planes and what they filled."""
+
+    depth: np.ndarray
+    """(H, W) float32: the network's depth with the planes filled in."""
+    filled: np.ndarray
+    """(H, W) bool: the pixels a plane gave their depth."""
+    labels: np.ndarray
+    """(H, W) int32: the regions (``regions``), 0 outside any."""
+    support: np.ndarray
+    """(H, W) float32: the confirmed depth (``fusion.validated_depth``), 0 elsewhere."""
+    blank: np.ndarray
+    """(labels.max() + 1,) bool: the blank regions."""
+    planes: dict[int, np.ndarray]
+    """Region → its accepted plane (a, b, c) (``fit_plane``)."""
+
+
+class FillStore:
+    """The step-1 fills of every view, for the vote: in memory, or (``folder``) one ``.npz`` per view
+    there with the last ``capacity`` views read kept (a large scene's maps are not all held)."""
+
+    def __init__(self, folder: Path | None = None, capacity: int = 12):
+        self.folder, self.capacity = folder, max(capacity, 2)
+        self._held: dict[int, ViewFill] = {}
+        if folder is not None:
+            folder.mkdir(parents=True, exist_ok=True)
+
+    def put(self, i: int, fill: ViewFill) -> None:
+        if self.folder is not None:
+            planes = np.array([[r, *p] for r, p in fill.planes.items()], np.float64).reshape(-1, 4)
+            with atomic_path(self.folder / f"{i}.npz") as tmp:
+                with open(tmp, "wb") as fh:
+                    np.savez(fh, depth=fill.depth, filled=fill.filled, labels=fill.labels,
+                             support=fill.support, blank=fill.blank, planes=planes)
+            self._held.pop(i, None)
+        self._keep(i, fill)
+
+    def get(self, i: int) -> ViewFill:
+        if i in self._held:
+            fill = self._held.pop(i)
+        else:
+            with np.load(self.folder / f"{i}.npz") as z:
+                fill = ViewFill(z["depth"], z["filled"], z["labels"], z["support"], z["blank"],
+                                {int(row[0]): row[1:].copy() for row in z["planes"]})
+        self._keep(i, fill)
+        return fill
+
+    def depth(self, i: int) -> np.ndarray:
+        return self.get(i).depth
+
+    def _keep(self, i: int, fill: ViewFill) -> None:
+        self._held[i] = fill
+        while self.folder is not None and len(self._held) > self.capacity:
+            self._held.pop(next(iter(self._held)))
+
+    def remove(self) -> None:
+        if self.folder is not None:
+            shutil.rmtree(self.folder, ignore_errors=True)
+
+
+def fill_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: PlanesConfig) -> ViewFill:
+    """Step 1 on view ``i``: its regions' planes (``region_planes``) filled into the network's depth
+    (``store``: a MapStore over the network's maps); the network's depth alone when the planes are off."""
     from .fusion import validated_depth
 
     view, depth = store.scene.views[i], store.depth(i)
-    confidence = store.confidence(i, depth.shape).copy()
-    out, filled, sky = depth.copy(), np.zeros(depth.shape, bool), np.zeros(depth.shape, bool)
-    if conf.enabled:
-        support, _ = validated_depth(store, i, sources, fusion)
-        rgb = store.colors(i).reshape(*depth.shape, 3)
-        labels = dim_regions_removed(regions(rgb, conf), rgb.max(axis=2), conf.min_brightness)
-        bounds = (view.depth_min or 0.0, view.depth_max or np.inf)
-        out, filled = plane_fill(depth, support, labels, conf, np.random.default_rng(i), bounds,
-                                 store.grey(i))
-        if conf.sky:
-            sky = np.isin(labels, sky_labels(store, i, sources, labels, out, conf))
-            out[sky], confidence[sky] = 0, 0
+    if not conf.enabled:
+        return ViewFill(depth.copy(), np.zeros(depth.shape, bool), np.zeros(depth.shape, np.int32),
+                        np.zeros(depth.shape, np.float32), np.zeros(1, bool), {})
+    support, _ = validated_depth(store, i, sources, fusion)
+    rgb = store.colors(i).reshape(*depth.shape, 3)
+    labels = dim_regions_removed(regions(rgb, conf), rgb.max(axis=2), conf.min_brightness)
+    blank, reach = region_masks(labels, conf, store.grey(i))
+    planes = region_planes(support, labels, conf, np.random.default_rng(i), blank, reach)
+    out, filled = depth.copy(), np.zeros(depth.shape, bool)
+    bounds = (view.depth_min or 0.0, view.depth_max or np.inf)
+    for r, plane in planes.items():
+        fill_region(out, filled, plane, labels == r, support, (support > 0) & ~reach if blank[r] else None,
+                    conf, bounds)
+    return ViewFill(out, filled, labels, support, blank, planes)
+
+
+def revoted(store, i: int, fill: ViewFill, chosen: dict[int, np.ndarray], conf: PlanesConfig) -> ViewFill:
+    """``fill`` with each region of ``chosen`` (region → plane, ``plane_vote.vote``) refilled from the
+    network's depth with its new plane."""
+    view, network = store.scene.views[i], store.depth(i)
+    out, filled, planes = fill.depth.copy(), fill.filled.copy(), dict(fill.planes)
+    reach = edge_reach(fill.labels, conf.support_reach)
+    bounds = (view.depth_min or 0.0, view.depth_max or np.inf)
+    for r, plane in chosen.items():
+        region = fill.labels == r
+        out[region], filled[region] = network[region], False
+        fill_region(out, filled, plane, region, fill.support, (fill.support > 0) & ~reach, conf, bounds)
+        planes[r] = plane
+    return ViewFill(out, filled, fill.labels, fill.support, fill.blank, planes)
+
+
+def finish_view(store, i: int, sources: list[int], fill: ViewFill, conf: PlanesConfig,
+                refine: RefineConfig | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """The rest of the pass on view ``i`` after its planes: sky removed and the other textured pixels
+    refined (``patchrecon.refine``) → (depth (H, W), confidence (H, W), counts)."""
+    out, filled = fill.depth.copy(), fill.filled
+    confidence = store.confidence(i, out.shape).copy()
+    sky = np.zeros(out.shape, bool)
+    if conf.enabled and conf.sky:
+        sky = np.isin(fill.labels, sky_labels(store, i, sources, fill.labels, out, conf))
+        out[sky], confidence[sky] = 0, 0
     refined = 0
     if refine is not None and refine.enabled:
         from .refine import refine_view
@@ -343,7 +469,15 @@ def complete_view(store, i: int, sources: list[int], fusion: FusionConfig, conf:
         if photometric is not None:
             confidence = confidence * photometric
     return out.astype(np.float32), confidence, {"filled": int((filled & ~sky).sum()), "sky": int(sky.sum()),
-                                                 "refined": refined, "pixels": int(depth.size)}
+                                                 "refined": refined, "pixels": int(out.size)}
+
+
+def complete_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: PlanesConfig,
+                  refine: RefineConfig | None = None) -> tuple[np.ndarray, np.ndarray, dict]:
+    """View ``i``'s network depth with its planes filled in (step 1 alone: no vote), its sky removed
+    and its other textured pixels refined → (depth (H, W), confidence (H, W), counts). ``store``: a
+    MapStore over the network's maps."""
+    return finish_view(store, i, sources, fill_view(store, i, sources, fusion, conf), conf, refine)
 
 
 def sources_among(scene: Scene, views: list[int], num: int) -> dict[int, list[int]]:
@@ -352,13 +486,32 @@ def sources_among(scene: Scene, views: list[int], num: int) -> dict[int, list[in
     return {i: [s for s in scene.views[i].sources[:num] if s in have and s != i] for i in views}
 
 
+def completed(store, plan: dict[int, list[int]], fusion: FusionConfig, conf: PlanesConfig,
+              refine: RefineConfig | None = None, fills: FillStore | None = None):
+    """The whole pass over the views of ``plan`` (view → its sources): step 1 on every view, the vote
+    (``plane_vote``, ``planes.vote``), then sky and refinement → yields (view, depth (H, W),
+    confidence (H, W), counts) view by view. ``fills``: where step 1's maps wait (default: memory)."""
+    from .plane_vote import vote
+
+    fills = fills if fills is not None else FillStore()
+    for i, sources in plan.items():
+        fills.put(i, fill_view(store, i, sources, fusion, conf))
+    chosen = vote(fills, store.scene, plan, conf, fusion) if conf.enabled and conf.vote else {}
+    for i, sources in plan.items():
+        fill = fills.get(i)
+        if i in chosen:
+            fill = revoted(store, i, fill, chosen[i], conf)
+        depth, confidence, counts = finish_view(store, i, sources, fill, conf, refine)
+        yield i, depth, confidence, {**counts, "revoted": len(chosen.get(i, {}))}
+
+
 def complete_views(store, views: list[int], fusion: FusionConfig, conf: PlanesConfig,
                    refine: RefineConfig | None = None) -> dict[int, tuple[np.ndarray, np.ndarray]]:
-    """Each of ``views`` completed (``complete_view``) from the maps of its first ``fusion.num_sources``
+    """Each of ``views`` completed (``completed``) from the maps of its first ``fusion.num_sources``
     sources among ``views`` → {view: (depth (H, W), confidence (H, W))}; every pass reads the store's
     network maps (none is replaced here), a view without such sources is left out."""
-    return {i: complete_view(store, i, sources, fusion, conf, refine)[:2]
-            for i, sources in sources_among(store.scene, views, fusion.num_sources).items() if sources}
+    plan = {i: s for i, s in sources_among(store.scene, views, fusion.num_sources).items() if s}
+    return {i: (d, c) for i, d, c, _ in completed(store, plan, fusion, conf, refine)}
 
 
 def _settings(conf: PlanesConfig, fusion: FusionConfig, refine: RefineConfig | None) -> dict:
@@ -446,19 +599,22 @@ def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None =
         logger.warning(f"planes: skipped ({e})")
         return {}
     record_path.unlink(missing_ok=True)
-    totals = {"filled": 0, "sky": 0, "refined": 0, "pixels": 0}
+    totals = {"filled": 0, "sky": 0, "refined": 0, "pixels": 0, "revoted": 0}
+    fills = FillStore(ws.depth / FILLS, capacity=fusion.num_sources + 2)
     with timed() as info:
-        for i, sources in plan.items():
+        for i, depth, confidence, counts in completed(store, plan, fusion, conf, refine, fills):
             view = scene.views[i]
-            depth, confidence, counts = complete_view(store, i, sources, fusion, conf, refine)
             K = view.scaled_K(depth.shape[1], depth.shape[0])
             write_view(output_paths(ws, view), depth, confidence, K)
             for k in totals:
                 totals[k] += counts[k]
+    fills.remove()
     counts = {"views": len(plan), **{f"{k}_share": totals[k] / max(totals["pixels"], 1)
-                                     for k in ("filled", "sky", "refined")}, **info}
+                                     for k in ("filled", "sky", "refined")},
+              "revoted_regions": totals["revoted"], **info}
     write_json_atomic(record_path, {"settings": _settings(conf, fusion, refine), "counts": counts})
     logger.info(f"planes: {len(plan)} views, {counts['filled_share']:.1%} of the pixels from planes, "
+                f"{counts['revoted_regions']} regions' planes changed by the vote, "
                 f"{counts['sky_share']:.1%} sky removed, {counts['refined_share']:.1%} refined, "
                 f"{info['seconds']:.1f} s")
     ws.update_summary("planes", counts)

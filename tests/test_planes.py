@@ -154,6 +154,7 @@ def test_pass_completes_blank_surfaces_and_is_undone_when_off(blank_scene):
         assert np.array_equal(read_pfm(planes.NetworkMaps(ws.root).depth_path(v.stem)), raw[v.stem])
     record = json.loads((ws.depth / planes.RECORD).read_text())
     assert record["counts"]["views"] == len(scene.views)
+    assert not (ws.depth / planes.FILLS).exists()  # step 1's maps are gone with the pass
     # a second call finds its record and writes nothing
     stamp = ws.depth_path(scene.views[0].stem).stat().st_mtime_ns
     planes.main(PlanesConfig(), ws, FusionConfig())
@@ -232,7 +233,7 @@ def test_an_interrupted_pass_reruns_to_the_uninterrupted_maps(blank_scene, monke
     src, ws, scene = blank_scene
     planes.main(PlanesConfig(), ws, FusionConfig(), overwrite=True)
     done = {v.stem: read_pfm(ws.depth_path(v.stem)).copy() for v in scene.views}
-    real, calls = planes.complete_view, []
+    real, calls = planes.finish_view, []
 
     def dies_at_the_third(*args, **kw):
         calls.append(1)
@@ -240,11 +241,11 @@ def test_an_interrupted_pass_reruns_to_the_uninterrupted_maps(blank_scene, monke
             raise KeyboardInterrupt
         return real(*args, **kw)
 
-    monkeypatch.setattr(planes, "complete_view", dies_at_the_third)
+    monkeypatch.setattr(planes, "finish_view", dies_at_the_third)
     with pytest.raises(KeyboardInterrupt):
         planes.main(PlanesConfig(tolerance=0.02), ws, FusionConfig())  # other settings: a new pass
     assert not (ws.depth / planes.RECORD).exists()
-    monkeypatch.setattr(planes, "complete_view", real)
+    monkeypatch.setattr(planes, "finish_view", real)
     planes.main(PlanesConfig(), ws, FusionConfig())
     for v in scene.views:
         assert np.array_equal(read_pfm(ws.depth_path(v.stem)), done[v.stem])
@@ -259,3 +260,44 @@ def test_refinement_alone_runs_in_the_pass(blank_scene):
     assert planes.NetworkMaps(ws.root).depth_path(scene.views[0].stem).exists()
     planes.main(PlanesConfig(enabled=False), ws, FusionConfig(), refine=RefineConfig(enabled=False))
     assert not planes.NetworkMaps(ws.root).depth_path(scene.views[0].stem).exists()  # put back
+
+
+def _step1(ws, scene):
+    from patchrecon.fusion import plan_views
+    from patchrecon.fusion.store import MapStore
+
+    conf, fusion = PlanesConfig(), FusionConfig()
+    store = MapStore(planes.NetworkMaps(ws.root), scene, capacity=fusion.num_sources + 2)
+    plan, _ = plan_views(scene, store, fusion)
+    fills = planes.FillStore()
+    for i, sources in plan.items():
+        fills.put(i, planes.fill_view(store, i, sources, fusion, conf))
+    return store, plan, fills
+
+
+def test_the_vote_gives_a_region_with_a_wrong_plane_the_plane_the_other_views_agree_on(blank_scene):
+    from patchrecon.plane_vote import agreement, vote
+
+    src, ws, scene = blank_scene
+    planes.main(PlanesConfig(), ws, FusionConfig(), overwrite=True)  # the network's maps kept aside
+    store, plan, fills = _step1(ws, scene)
+    f = fills.get(0)
+    r = max((r for r in f.planes if f.blank[r]), key=lambda r: (f.labels == r).sum())  # the floor
+    region, right = f.labels == r, f.planes[r]
+    wrong = right * 1.15  # 13 % nearer: a plane through the wrong support
+    fills.put(0, planes.revoted(store, 0, f, {r: wrong}, PlanesConfig()))
+    idx = np.flatnonzero(region.ravel())[::7]
+    own = agreement(scene, fills.depth, 0, region.shape, idx, wrong, plan[0], 0.01)
+    true = agreement(scene, fills.depth, 0, region.shape, idx, right, plan[0], 0.01)
+    assert own < 0.05 and true > 0.4, (own, true)
+    chosen = vote(fills, scene, plan, PlanesConfig(), FusionConfig())
+    assert r in chosen.get(0, {})
+    x, y = planes.pixel_grid(region.shape)
+    q_new = chosen[0][r][0] * x[region] + chosen[0][r][1] * y[region] + chosen[0][r][2]
+    q_right = right[0] * x[region] + right[1] * y[region] + right[2]
+    assert np.median(np.abs(q_new / q_right - 1)) < 0.005
+    fixed = planes.revoted(store, 0, fills.get(0), chosen[0], PlanesConfig())
+    gt = read_pfm(src / "gt_depth" / f"{scene.views[0].stem}.pfm")
+    m = region & fixed.filled & (gt > 0)
+    assert (np.abs(fixed.depth[m] / gt[m] - 1) < 0.01).mean() > 0.8
+    assert vote(fills, scene, plan, PlanesConfig(vote_min=1.01), FusionConfig()) == {}
