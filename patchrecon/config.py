@@ -503,13 +503,27 @@ class PlanesConfig:
     vote: bool = True
     """After every view has its planes, each blank region takes the plane of another view's blank
     region that agrees better with the other views' maps (``patchrecon.plane_vote``): RANSAC in one
-    view can take a wrong plane or none where the other views got the surface right."""
+    view can take a wrong plane or none where the other views got the surface right. Measured by
+    rerunning the pass on the same network maps (held-out seed 931, which chose the thresholds; off →
+    on): shipped weights within 1 % 0.5945 → 0.6202, weak pixels 0.370 → 0.446, F@2 0.4933 → 0.5120
+    (most of it on weak: 0.544 → 0.726, F@2 0.519 → 0.664; facade_weak 0.531 → 0.555, F@2 0.184 →
+    0.188; the others unchanged, facade +0.0003 F@2); + ``selfsupervise`` 0.6028 → 0.6259, F@2
+    0.5084 → 0.5216 (facade_weak's F@2 0.2050 → 0.2037). The demo: 0.644 → 0.774, weak 0.626 →
+    0.769, F@2 0.769 → 0.811. dinoSR, templeSR: no region changed (their regions are not blank).
+    Choosing each RANSAC plane among its 32 best by the spread test instead (no vote) gained less
+    (within 1 % +0.0109 with pseudo-labels, 0 without) and cost hard 0.008; with the vote it added
+    nothing. Fitting the planes to the refined depths of their support lost (+ ``selfsupervise``,
+    weak: 0.734 → 0.697, F@2 0.677 → 0.517)."""
     vote_min: float = 0.4
     """Agreement a voted plane needs (``plane_vote.agreement``: the share of the region's (pixel,
     source) pairs within ``fusion.max_depth_error`` of the source's map). Seed 931 (weak): true planes
     0.4–0.66, wrong ones 0.01–0.08."""
     vote_margin: float = 0.05
     """... and by how much it must beat the region's own plane."""
+    vote_tolerance: float = 0.0
+    """Relative depth difference within which a source agrees (0: ``fusion.max_depth_error``, 1 %).
+    0.3 % (which favours the more precise of two right planes) on seed 931, F@2 against 1 %: shipped
+    weights −0.0037 (vote_min 0.3) / −0.0110 (0.4); + ``selfsupervise`` +0.0011 / −0.0090."""
     sky: bool = True
     """Regions that look like sky (at infinity) lose their depth."""
     sky_ratio: float = 0.5

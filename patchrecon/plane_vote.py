@@ -118,6 +118,7 @@ def vote(fills, scene: Scene, plan: dict[int, list[int]], conf: PlanesConfig,
          fusion: FusionConfig) -> dict[int, dict[int, np.ndarray]]:
     """Step 2 (module docstring) over the step-1 fills ``fills`` (``planes.FillStore``; ``plan``: view →
     its sources) → view → {region: the plane (a, b, c) it takes instead}, nothing applied."""
+    tol = conf.vote_tolerance or fusion.max_depth_error
     candidates = {}  # origin view → [world planes of its blank regions]
     for i in plan:
         f = fills.get(i)
@@ -126,27 +127,33 @@ def vote(fills, scene: Scene, plan: dict[int, list[int]], conf: PlanesConfig,
     out: dict[int, dict[int, np.ndarray]] = {}
     for i, sources in plan.items():
         f = fills.get(i)
-        shape = f.depth.shape
         for r in np.unique(f.labels[f.labels > 0]):
             region = f.labels == r
             if not f.blank[r] or (conf.skip_top and region[0].any()):
                 continue
-            idx = np.flatnonzero(region.ravel())
-            rng = np.random.default_rng((i, int(r)))
-            idx = np.sort(rng.choice(idx, size=min(len(idx), SAMPLES), replace=False))
-            own = f.planes.get(int(r))
-            own_score = (agreement(scene, fills.depth, i, shape, idx, own, sources, fusion.max_depth_error)
-                         if own is not None else None)
-            scores, planes = {}, {}
-            for o in sources:
-                others = [s for s in sources if s != o]
-                for k, world in enumerate(candidates.get(o, [])):
-                    abc = plane_in_view(scene.views[i], shape, world)
-                    if abc is None:
-                        continue
-                    scores[(o, k)], planes[(o, k)] = agreement(scene, fills.depth, i, shape, idx, abc, others,
-                                                               fusion.max_depth_error), abc
-            best = choose(scores, own_score, conf)
-            if best is not None:
-                out.setdefault(i, {})[int(r)] = planes[best]
+            plane = region_choice(scene, fills, i, int(r), region, sources, candidates, conf, tol)
+            if plane is not None:
+                out.setdefault(i, {})[int(r)] = plane
     return out
+
+
+def region_choice(scene: Scene, fills, i: int, r: int, region: np.ndarray, sources: list[int],
+                  candidates: dict[int, list[np.ndarray]], conf: PlanesConfig, tol: float
+                  ) -> np.ndarray | None:
+    """The plane (a, b, c) region ``r`` (``region`` (H, W) bool) of view ``i`` takes instead of its own
+    (``choose``), among the world planes of its sources' blank regions (``candidates``: view → planes);
+    None to keep its own."""
+    own, shape = fills.get(i).planes.get(r), region.shape
+    idx = np.flatnonzero(region.ravel())
+    idx = np.sort(np.random.default_rng((i, r)).choice(idx, size=min(len(idx), SAMPLES), replace=False))
+    own_score = None if own is None else agreement(scene, fills.depth, i, shape, idx, own, sources, tol)
+    scores, planes = {}, {}
+    for o in sources:
+        others = [s for s in sources if s != o]
+        for k, world in enumerate(candidates.get(o, [])):
+            abc = plane_in_view(scene.views[i], shape, world)
+            if abc is not None:
+                scores[(o, k)] = agreement(scene, fills.depth, i, shape, idx, abc, others, tol)
+                planes[(o, k)] = abc
+    best = choose(scores, own_score, conf)
+    return None if best is None else planes[best]
