@@ -601,14 +601,16 @@ def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None =
     record_path.unlink(missing_ok=True)
     totals = {"filled": 0, "sky": 0, "refined": 0, "pixels": 0, "revoted": 0}
     fills = FillStore(ws.depth / FILLS, capacity=fusion.num_sources + 2)
-    with timed() as info:
-        for i, depth, confidence, counts in completed(store, plan, fusion, conf, refine, fills):
-            view = scene.views[i]
-            K = view.scaled_K(depth.shape[1], depth.shape[0])
-            write_view(output_paths(ws, view), depth, confidence, K)
-            for k in totals:
-                totals[k] += counts[k]
-    fills.remove()
+    try:
+        with timed() as info:
+            for i, depth, confidence, counts in completed(store, plan, fusion, conf, refine, fills):
+                view = scene.views[i]
+                K = view.scaled_K(depth.shape[1], depth.shape[0])
+                write_view(output_paths(ws, view), depth, confidence, K)
+                for k in totals:
+                    totals[k] += counts[k]
+    finally:
+        fills.remove()  # also when interrupted: a rerun starts again from the network's maps
     counts = {"views": len(plan), **{f"{k}_share": totals[k] / max(totals["pixels"], 1)
                                      for k in ("filled", "sky", "refined")},
               "revoted_regions": totals["revoted"], **info}

@@ -245,6 +245,7 @@ def test_an_interrupted_pass_reruns_to_the_uninterrupted_maps(blank_scene, monke
     with pytest.raises(KeyboardInterrupt):
         planes.main(PlanesConfig(tolerance=0.02), ws, FusionConfig())  # other settings: a new pass
     assert not (ws.depth / planes.RECORD).exists()
+    assert not (ws.depth / planes.FILLS).exists()  # step 1's maps do not outlive the pass
     monkeypatch.setattr(planes, "finish_view", real)
     planes.main(PlanesConfig(), ws, FusionConfig())
     for v in scene.views:
