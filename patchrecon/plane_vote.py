@@ -69,7 +69,7 @@ def agreement(scene: Scene, depth_of, i: int, shape: tuple[int, int], idx: np.nd
     """Share of (pixel, source) pairs where view ``i``'s pixels ``idx`` (flat, of a map of ``shape``)
     on the plane ``abc`` land within ``tol`` (relative) of the source's depth ``depth_of(j)`` (H_j, W_j);
     pairs that fall outside a source or behind it are not counted (0.0 when none is left)."""
-    from .fusion.geometry import relative_pose
+    from .fusion.geometry import inside_image, project, relative_pose
 
     h, w = shape
     u, v = (idx % w).astype(np.float64), (idx // w).astype(np.float64)
@@ -84,15 +84,11 @@ def agreement(scene: Scene, depth_of, i: int, shape: tuple[int, int], idx: np.nd
         hj, wj = Dj.shape
         R, t = relative_pose(scene.views[j].cam_from_world, scene.views[i].cam_from_world)
         P = R @ X + t[:, None]
-        z = P[2]
-        front = ok & (z > 1e-12)
-        zs = np.where(front, z, 1.0)
-        Kj = scene.views[j].scaled_K(wj, hj)
-        uj = np.rint((Kj[0, 0] * P[0] + Kj[0, 1] * P[1]) / zs + Kj[0, 2])
-        vj = np.rint(Kj[1, 1] * P[1] / zs + Kj[1, 2])
-        inside = front & (uj >= 0) & (uj < wj) & (vj >= 0) & (vj < hj)
-        dj = Dj[vj[inside].astype(np.int64), uj[inside].astype(np.int64)]
-        agree += int((np.abs(dj - z[inside]) < tol * z[inside]).sum())
+        uj, vj, _ = project(P, scene.views[j].scaled_K(wj, hj))  # NaN behind the source
+        inside = ok & inside_image(uj, vj, hj, wj)
+        z = P[2, inside]
+        dj = Dj[np.rint(vj[inside]).astype(np.int64), np.rint(uj[inside]).astype(np.int64)]
+        agree += int((np.abs(dj - z) < tol * z).sum())
         total += int(inside.sum())
     return agree / total if total else 0.0
 

@@ -228,18 +228,29 @@ def fill_region(out: np.ndarray, filled: np.ndarray, plane: np.ndarray, region: 
     """Give the unconfirmed pixels of ``region`` (H, W) bool the depth of ``plane``, in ``out`` (H, W)
     and marked in ``filled`` (H, W), both in place; ``deep`` (blank regions: the confirmed pixels deeper
     inside than ``support_reach``): those of them off the plane by more than ``deep_tolerance`` too."""
-    x, y = pixel_grid(region.shape)
+    w = region.shape[1]
     target = region & (support <= 0)
     if deep is not None:  # the confirmed guesses the plane did not rest on, where they are off it
-        deep = region & deep
-        q = plane[0] * x[deep] + plane[1] * y[deep] + plane[2]
-        target[deep] = np.abs(q * support[deep] - 1) > conf.deep_tolerance
-    q = plane[0] * x[target] + plane[1] * y[target] + plane[2]
+        rows, cols = np.nonzero(region & deep)
+        q = plane[0] * cols / w + plane[1] * rows / w + plane[2]
+        off = np.abs(q * support[rows, cols] - 1) > conf.deep_tolerance
+        target[rows[off], cols[off]] = True
+    rows, cols = np.nonzero(target)
+    q = plane[0] * cols / w + plane[1] * rows / w + plane[2]
     d = 1.0 / np.maximum(q, 1e-12)
     ok = (q > 0) & (d >= bounds[0]) & (d <= bounds[1])
-    idx = np.flatnonzero(target.ravel())[ok]
-    out.ravel()[idx] = d[ok]
-    filled.ravel()[idx] = True
+    out[rows[ok], cols[ok]] = d[ok]
+    filled[rows[ok], cols[ok]] = True
+
+
+def fill_planes(out: np.ndarray, filled: np.ndarray, planes: dict[int, np.ndarray], labels: np.ndarray,
+                support: np.ndarray, blank: np.ndarray, reach: np.ndarray, conf: PlanesConfig,
+                bounds: tuple[float, float]) -> None:
+    """``fill_region`` for every region → plane of ``planes``, in place (``blank``, ``reach``:
+    ``region_masks``)."""
+    deep = (support > 0) & ~reach
+    for r, plane in planes.items():
+        fill_region(out, filled, plane, labels == r, support, deep if blank[r] else None, conf, bounds)
 
 
 def region_masks(labels: np.ndarray, conf: PlanesConfig, grey: np.ndarray | None
@@ -261,9 +272,8 @@ def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf:
     also replaces its confirmed depths deeper inside that are off it by more than ``tolerance``."""
     blank, reach = region_masks(labels, conf, grey)
     out, filled = depth.copy(), np.zeros(depth.shape, bool)
-    for r, plane in region_planes(support, labels, conf, rng, blank, reach).items():
-        fill_region(out, filled, plane, labels == r, support, (support > 0) & ~reach if blank[r] else None,
-                    conf, bounds)
+    fill_planes(out, filled, region_planes(support, labels, conf, rng, blank, reach), labels, support, blank,
+                reach, conf, bounds)
     return out, filled
 
 
@@ -429,26 +439,26 @@ def fill_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: Pla
     blank, reach = region_masks(labels, conf, store.grey(i))
     planes = region_planes(support, labels, conf, np.random.default_rng(i), blank, reach)
     out, filled = depth.copy(), np.zeros(depth.shape, bool)
-    bounds = (view.depth_min or 0.0, view.depth_max or np.inf)
-    for r, plane in planes.items():
-        fill_region(out, filled, plane, labels == r, support, (support > 0) & ~reach if blank[r] else None,
-                    conf, bounds)
+    fill_planes(out, filled, planes, labels, support, blank, reach, conf, _bounds(view))
     return ViewFill(out, filled, labels, support, blank, planes)
 
 
 def revoted(store, i: int, fill: ViewFill, chosen: dict[int, np.ndarray], conf: PlanesConfig) -> ViewFill:
     """``fill`` with each region of ``chosen`` (region → plane, ``plane_vote.vote``) refilled from the
     network's depth with its new plane."""
-    view, network = store.scene.views[i], store.depth(i)
-    out, filled, planes = fill.depth.copy(), fill.filled.copy(), dict(fill.planes)
-    reach = edge_reach(fill.labels, conf.support_reach)
-    bounds = (view.depth_min or 0.0, view.depth_max or np.inf)
-    for r, plane in chosen.items():
+    network = store.depth(i)
+    out, filled = fill.depth.copy(), fill.filled.copy()
+    for r in chosen:
         region = fill.labels == r
         out[region], filled[region] = network[region], False
-        fill_region(out, filled, plane, region, fill.support, (fill.support > 0) & ~reach, conf, bounds)
-        planes[r] = plane
-    return ViewFill(out, filled, fill.labels, fill.support, fill.blank, planes)
+    fill_planes(out, filled, chosen, fill.labels, fill.support, fill.blank,
+                edge_reach(fill.labels, conf.support_reach), conf, _bounds(store.scene.views[i]))
+    return ViewFill(out, filled, fill.labels, fill.support, fill.blank, {**fill.planes, **chosen})
+
+
+def _bounds(view) -> tuple[float, float]:
+    """The view's depth range (0, ∞ where unknown): the fills stay inside it."""
+    return view.depth_min or 0.0, view.depth_max or np.inf
 
 
 def finish_view(store, i: int, sources: list[int], fill: ViewFill, conf: PlanesConfig,
