@@ -236,6 +236,18 @@ def test_backproject_and_scale_intrinsics():
     assert Kq[0, 0, 2].item() == pytest.approx((3.5 + 0.5) / 4 - 0.5)
 
 
+def test_poses_and_rays_stay_float32_under_bf16_autocast():
+    """Autocast runs matrix products in bf16 (8-bit mantissa): a relative pose made there is off by up
+    to 0.4 %, which shifted the depth of every view by 0.1–0.4 % before the geometry opted out."""
+    E_ref, E_src = _pair()
+    K = _K(40, 30)
+    exact_T, exact_X = relative_pose(E_ref, E_src), backproject(torch.full((1, 30, 40), 2.0), K)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        T, X = relative_pose(E_ref, E_src), backproject(torch.full((1, 30, 40), 2.0), K)
+    assert T.dtype == X.dtype == torch.float32
+    assert torch.allclose(T, exact_T, atol=1e-6) and torch.allclose(X, exact_X, atol=1e-6)
+
+
 def test_bf16_features_are_sampled_in_float32():
     H, W = 8, 10
     K = _K(W, H)

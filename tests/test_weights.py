@@ -134,6 +134,25 @@ def test_default_checkpoint_beats_random_init_in_bf16_and_on_the_compiled_path(t
         assert abs(v - fp32) < 0.03, (name, v, fp32)
 
 
+def test_bf16_depth_of_the_shipped_network_is_not_shifted_from_fp32(tmp_path):
+    """bf16 autocast changes the network's depth by rounding noise, not by a scale: the median
+    relative difference from fp32 is below 0.01 % and nine pixels in ten are within 0.1 % of it (a
+    relative pose made in bf16 shifted whole views by 0.1–0.4 %)."""
+    from patchrecon.runtime import autocast, bf16_supported
+
+    if not bf16_supported(torch.device("cpu")):
+        pytest.skip("no bf16 on this CPU")
+    torch.set_num_threads(1)
+    s = _sample(tmp_path, views=5, width=320, height=256, index=2)
+    model = load_weights("default", ModelConfig()).model
+    fp32 = _predict(model, s)[0].astype(np.float64)
+    with autocast(torch.device("cpu"), True):
+        bf16 = _predict(model, s)[0].astype(np.float64)
+    rel = (bf16 - fp32) / fp32
+    assert abs(np.median(rel)) < 1e-4, np.median(rel)  # measured 2e-6 (with the bf16 pose: 5.3e-4)
+    assert (np.abs(rel) < 0.001).mean() > 0.9, (np.abs(rel) < 0.001).mean()  # 0.98 (0.31)
+
+
 def test_the_configured_runtime_fields_apply_to_a_checkpoints_network():
     """The checkpoint fixes the architecture; how it runs (here: the hypothesis spacing) is the user's."""
     shipped = load_weights("default", ModelConfig())

@@ -34,13 +34,14 @@ def relative_pose(E_ref: torch.Tensor, E_src: torch.Tensor) -> torch.Tensor:
         True
     """
     dtype = _geom_dtype(E_ref, E_src)
-    E_ref = E_ref.to(dtype)
-    R, t = E_ref[:, :3, :3], E_ref[:, :3, 3:]
-    inv = torch.zeros_like(E_ref)
-    inv[:, :3, :3] = R.transpose(1, 2)
-    inv[:, :3, 3:] = -R.transpose(1, 2) @ t
-    inv[:, 3, 3] = 1.0
-    return E_src.to(dtype) @ inv
+    with torch.autocast(E_ref.device.type, enabled=False):  # autocast would run these products in bf16
+        E_ref = E_ref.to(dtype)
+        R, t = E_ref[:, :3, :3], E_ref[:, :3, 3:]
+        inv = torch.zeros_like(E_ref)
+        inv[:, :3, :3] = R.transpose(1, 2)
+        inv[:, :3, 3:] = -R.transpose(1, 2) @ t
+        inv[:, 3, 3] = 1.0
+        return E_src.to(dtype) @ inv
 
 
 def scale_intrinsics(K: torch.Tensor, sx: float, sy: float | None = None) -> torch.Tensor:
@@ -103,8 +104,9 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """
     B, H, W = depth.shape
     dtype = _geom_dtype(depth, K)
-    rays = torch.linalg.inv(K.to(dtype)) @ pixel_grid(H, W, depth.device, dtype)
-    return (rays * depth.to(dtype).reshape(B, 1, H * W)).reshape(B, 3, H, W)
+    with torch.autocast(depth.device.type, enabled=False):
+        rays = torch.linalg.inv(K.to(dtype)) @ pixel_grid(H, W, depth.device, dtype)
+        return (rays * depth.to(dtype).reshape(B, 1, H * W)).reshape(B, 3, H, W)
 
 
 def _to_grid(uvz: torch.Tensor, Hs: int, Ws: int) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
