@@ -450,11 +450,21 @@ class PlanesConfig:
     silhouettes."""
     min_support: int = 50
     """Confirmed pixels a region needs for a plane."""
-    support_reach: int = 2
+    support_reach: int = 0
     """In a blank region (``blank_std``) only the confirmed pixels on its edge band and at most this
-    many px inside it support its plane (-1: all of them), and the plane replaces the confirmed
-    depths deeper inside that are off it (by more than ``tolerance``). Fusion confirms the network's
-    consistent guesses on a blank surface too: on seed 951 (12 views 480×360, shipped network) the
+    many px inside it support its plane (-1: all of them; 0: the band alone, the edge pixels outside
+    the region), and the plane replaces the confirmed depths deeper inside that are off it (by more
+    than ``deep_tolerance``). 0 since stop 28: with the bf16 poses fixed, the network's depth on the
+    blank pixels just inside a region's edge is farther than the truth (the demo's floor, 0–3 px
+    inside: +0.24–0.26 %, against +0.14 % on its edge pixels), and the planes resting on them were
+    0.1–0.5 % too far, more than F@2's 2 mm (0.28 %) allows. Chosen on seed 931 (the pass rerun on
+    the shipped network's maps, reach 2 → 1 → 0): weak F@2 0.530 → 0.593 → 0.648 (within 1 % 0.692
+    → 0.697 → 0.689), facade_weak F@2 0.202 → 0.292 → 0.300 (0.562 → 0.565 → 0.566); the other six
+    presets have no blank region. Checked on seed 991 (2 → 0): weak F@2 0.576 → 0.602 (within 1 %
+    0.682 → 0.683), facade_weak 0.218 → 0.241 (0.534 → 0.539); the demo F@2 0.751 → 0.824, within
+    1 % 0.769 → 0.759, weak pixels 0.762 → 0.751. Before, 2 was chosen on seed 951 with the former
+    network and no vote, where fusion confirms the network's consistent guesses on a blank surface
+    too: on seed 951 (12 views 480×360, shipped network) the
     edge band's confirmed depths were 0.75–1.0 within 1 %, those more than 6 px inside 0.03–0.4, and
     RANSAC over all of them took the guesses' plane (weak's floor: 30 % of its support on the true
     plane, 32 % on the guesses'). Chosen there on the fill alone (within 1 %, weak 0.452 → 0.610 /
@@ -542,13 +552,14 @@ class DepthConfig:
     weights: str = "adapted"
     """'adapted' (the workspace's adapted checkpoint, else 'default'), 'default', 'none' or a path."""
     bf16: bool = True
-    """bf16 autocast where supported (CUDA, CPUs with AMX/AVX-512-bf16): faster, less precise in
-    places. Measured against fp32 on a 2-core AMD EPYC with AVX-512-bf16: templeSR (the same SfM
-    model for both) SfM observations within 1 % of the depth 0.925 (bf16) / 0.949 (fp32), dinoSR (GT
-    cameras) 0.896 / 0.929 with 567k / 598k fused points, its depth stage 46 / 61 s (the whole run
-    106 / 122 s; one run each); the demo within 1 % 0.641 / 0.685, weak 0.622 / 0.670, but F@2 0.775 /
-    0.725; held-out synthetic seed 991 (8 presets, no adaptation) within 1 % 0.5908 / 0.5937, weak
-    0.375 / 0.373, F@2 0.4981 / 0.4978. On, since fp32 loses F@2 where it gains depth within 1 %."""
+    """bf16 autocast where supported (CUDA, CPUs with AMX/AVX-512-bf16): the convolutions in bf16,
+    the geometry (poses, rays, sampling coordinates) and the softmax over depth in fp32. The shipped
+    network's bf16 depth is within 0.1 % of its fp32 depth on 98 % of the pixels, median difference
+    2e-6 (``test_weights``); its depth stage took 46 s against 61 s in fp32 on dinoSR (2-core AMD
+    EPYC with AVX-512-bf16). Until stop 28 the relative poses were made under autocast, in bf16, and
+    shifted whole views by −0.4 … +0.3 %: the differences measured then (templeSR 0.925 against
+    0.949 in fp32, dinoSR 0.896 against 0.929) were that, and are gone (templeSR 0.946, dinoSR 0.922
+    in bf16 since)."""
     device: str = "cpu"
     """'cpu' or 'cuda'."""
     keep_out_of_range: bool = False

@@ -10,8 +10,8 @@ white floor, a wall, plaster): fusion keeps little of it. Per view, after every 
 2. **support** — the pixels fusion's own rule confirms on the network's maps
    (``fusion.validated_depth``), counted for the region within 3 px of it (texture lies on its edges);
    in a *blank* region (the photo's local spread below ``blank_std``) only those on its edge band
-   and at most ``support_reach`` px inside it: deeper in, fusion also confirms the network's
-   consistent guesses, and the plane replaces those that are off it;
+   and at most ``support_reach`` px inside it (0: the band alone): inside, fusion also confirms the
+   network's consistent guesses, and the plane replaces those that are off it;
 3. **plane** — RANSAC on the support of inverse depth affine in the pixel coordinates (exact for a
    plane: 1/d = a·x + b·y + c); accepted when it explains ``min_inliers`` of the support, spread over
    the region (``min_spread``), and the region does not reach the photo's top row (``skip_top``: the

@@ -5,7 +5,8 @@ One labelling pass (``make_labels``) on a workspace:
 1. depth of every view with the given network (``depth.view_inputs`` / ``depth.predict``, N1 views,
    longest side ``selfsup.max_image_size``: the size adaptation crops from), in fp32 (labels are
    targets at 0.3 %: bf16 depth labelled 0.12–0.14 instead of 0.20–0.28 of the pixels, less
-   precisely), out-of-range depths dropped, written to ``pseudo/depth/``; with
+   precisely — measured while the bf16 path made its relative poses in bf16, fixed in stop 28),
+   out-of-range depths dropped, written to ``pseudo/depth/``; with
    ``selfsup.pseudo_complete`` those maps then go through the depth stage's planes pass and
    refinement (``complete_maps``);
 2. fusion's verdict on those maps (``fusion.validated_depth``, N2 = ``selfsup.pseudo_min_views``,

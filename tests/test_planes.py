@@ -300,5 +300,6 @@ def test_the_vote_gives_a_region_with_a_wrong_plane_the_plane_the_other_views_ag
     fixed = planes.revoted(store, 0, fills.get(0), chosen[0], PlanesConfig())
     gt = read_pfm(src / "gt_depth" / f"{scene.views[0].stem}.pfm")
     m = region & fixed.filled & (gt > 0)
-    assert (np.abs(fixed.depth[m] / gt[m] - 1) < 0.01).mean() > 0.8
+    err = np.abs(fixed.depth[m] / gt[m] - 1)  # the wrong plane's fill was 13 % off
+    assert np.median(err) < 0.001 and (err < 0.01).mean() > 0.75, (np.median(err), (err < 0.01).mean())
     assert vote(fills, scene, plan, PlanesConfig(vote_min=1.01), FusionConfig()) == {}
