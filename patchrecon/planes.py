@@ -269,7 +269,7 @@ def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf:
     plane's depth; ``support`` (H, W): confirmed depth, 0 elsewhere → (depth, filled (H, W) bool).
     A blank region (``blank_regions`` of the photo ``grey`` (H, W); every region when None) takes its
     plane from the support on its edge band and at most ``support_reach`` px inside, and the plane
-    also replaces its confirmed depths deeper inside that are off it by more than ``tolerance``."""
+    also replaces its confirmed depths deeper inside that are off it by more than ``deep_tolerance``."""
     blank, reach = region_masks(labels, conf, grey)
     out, filled = depth.copy(), np.zeros(depth.shape, bool)
     fill_planes(out, filled, region_planes(support, labels, conf, rng, blank, reach), labels, support, blank,
