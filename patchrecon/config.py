@@ -485,7 +485,9 @@ class PlanesConfig:
     blank surfaces 0.2 (weak, facade_weak), hard's 0.5 (noise, exposure changes); Sceaux's gravel and
     facade 0.6–1.1, dinoSR's plaster 1.0–2.8, the textured presets 0.7–3. On real photos, sensor
     noise keeps most surfaces above it: there the network sees something and its confirmed depths
-    inside a region are kept as support."""
+    inside a region are kept as support. At 0.55 (hard's surfaces blank too; seed 991) hard's within
+    1 % falls 0.193 → 0.178: the floor's planes are 5 % and more off (its edges include cast
+    shadows, which the moving light moves between views)."""
     tolerance: float = 0.015
     """Relative depth error of a plane's inliers."""
     deep_tolerance: float = 0.003
@@ -507,7 +509,13 @@ class PlanesConfig:
     network gives far depths consistent enough across views for fusion to confirm a plane (Sceaux's
     blue sky took one). Measured again with the edge-band support on every region (seed 951): off,
     facade_weak's F@2 0.351 → 0.324 (its wall and sky are one region and the wall's plane covers the
-    sky), facade 0.777 → 0.764."""
+    sky), facade 0.777 → 0.764. Again in stop 29 (seed 931, the shipped network's maps): off, the
+    merged wall gets its plane (facade_weak within 1 % 0.566 → 0.670) but the cloud is worse (F@2
+    0.300 → 0.270, F@5 0.626 → 0.572: the wall's plane is 0.1–0.6 % near, a quarter of it within 0.3 %,
+    and it covers the sky), and the backdrops of the other presets take planes (F@2 −0.005 …
+    −0.012); with a per-pixel sky test (9×9-px grey differences at infinity against the plane, as
+    ``sky_ratio`` / ``sky_margin``) keeping the plane off the sky, facade_weak F@2 0.282, rich 0.682
+    (0.690 on)."""
     iterations: int = 1000
     """RANSAC hypotheses per region."""
     vote: bool = True

@@ -107,7 +107,17 @@ synthetic gain and none of the real losses: 931 0.602 / 0.378 / 0.494, 932 0.614
 ablation (each term off) and the table of the adaptation steps. Teacher → student → round 2 (r9b:
 r9 labels again and trains 200 more steps from itself): 931 0.590 → 0.603 → 0.611 (weak 0.352 →
 0.380 → 0.402, F@2 0.483 → 0.502 → 0.500), 932 0.603 → 0.614 → 0.619 (F@2 0.504 → 0.509 → 0.519);
-not yet measured on 991 or the real scenes, so not shipped."""
+not yet measured on 991 or the real scenes, so not shipped.
+
+Stop 29, round 2 from the shipped default (teacher and start the default, labels from today's depth
+stage: 19 scenes, 171 views, made and labelled in 6.4 min; 200 steps; then ``--soup --start-share 0.5``),
+held-out, no adaptation, within 1 % / weak / F@2 (8 presets): report seed 991 default 0.6104 /
+0.4239 / 0.5107 → 0.6141 / 0.4284 / 0.5175 (+0.0037, 7/8), but with training seed 1 0.6072 / 0.4179
+/ 0.5147 (−0.0031, 1/8; the hard preset alone 0.203 against 0.178); the round alone 0.6135 / 0.4216
+/ 0.5160; the soup of both seeds (0.5 default + 0.25 + 0.25) 0.6115 / 0.4245 / 0.5132 (+0.0012,
+5/8). Selection seed 931: default 0.6229 / 0.4408 / 0.5319, seed 0 0.6276 / 0.4520 / 0.5321, the
+two-seed soup 0.6261 / 0.4503 / 0.5294. The two training seeds differ by more than the round gains,
+so it is not shipped (real scenes not measured)."""
 REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
 EXPORTED = ("model", "model_conf", "step", "config", "kind")
