@@ -532,6 +532,18 @@ class PlanesConfig:
     (within 1 % +0.0109 with pseudo-labels, 0 without) and cost hard 0.008; with the vote it added
     nothing. Fitting the planes to the refined depths of their support lost (+ ``selfsupervise``,
     weak: 0.734 → 0.697, F@2 0.677 → 0.517)."""
+    refit: bool = True
+    """After the sky and the refinement, the blank regions' planes are fitted again (step 1 and the
+    vote, blank regions only) to the edge bands that fusion confirms on the finished maps, and their
+    fills replace the first ones (``planes.refitted``); nothing else changes. The network's depth on
+    a blank region's edge band is off where the edge is a silhouette against the far background or
+    an occluder's (seed 931 weak: the wall's band +0.3 … +1.7 % per view); the refinement mends part
+    of it (+0.0 … +1.1 %). Measured by rerunning the pass on the shipped network's maps (off → on):
+    selection seed 931 weak within 1 % 0.689 → 0.740, F@2 0.648 → 0.675; facade_weak 0.566 → 0.583,
+    F@2 0.300 → 0.329; report seed 991 weak 0.683 → 0.750, F@2 0.602 → 0.651; facade_weak 0.539 →
+    0.557, F@2 0.241 → 0.262; the presets without blank regions unchanged. A second whole pass over
+    the finished maps instead (planes on every region and the refinement again) lost within 1 % on
+    every textured preset (931: −0.0136 in all)."""
     vote_min: float = 0.4
     """Agreement a voted plane needs (``plane_vote.agreement``: the share of the region's (pixel,
     source) pairs within ``fusion.max_depth_error`` of the source's map). Seed 931 (weak): true planes

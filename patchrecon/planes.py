@@ -24,11 +24,17 @@ white floor, a wall, plaster): fusion keeps little of it. Per view, after every 
    infinity (the rotation-only homography K_j R_j R_iᵀ K_i⁻¹) than at its depth, by ``sky_ratio``
    and ``sky_margin``, loses its depth (0, confidence 0): the multi-view check alone lets the
    network's consistent far guesses into the cloud.
+6. **refit** (``depth.planes.refit``) — once every view is finished (sky removed, textured pixels
+   refined), the blank regions' planes are fitted again (steps 2–4, blank regions only) to the edge
+   bands that fusion confirms on the finished maps, and replace the first fills: the network's depth
+   on a band is off where the edge is a silhouette or an occluder's, and the refinement mends part
+   of it.
 
 Files: the network's maps are kept in ``depth/network/<stem>.{depth,conf}.pfm`` (the pass reads
 only those, so a rerun gives the same maps); ``depth/<stem>.*`` (PFM, preview, COLMAP maps) are
 rewritten; ``depth/planes.json`` records a finished pass and its settings; step 1's maps wait for the vote in
-``depth/planes_step1/`` (one ``.npz`` per view, removed when the pass ends). The depth stage removes a
+``depth/planes_step1/`` and the finished maps for the refit in ``depth/planes_finished/`` (one
+``.npz`` per view, removed when the pass ends). The depth stage removes a
 view's kept maps before it writes the view (``forget_network_maps``): a view without them holds the
 network's map, which is kept, and the pass reruns for all views. With the pass off, the network's
 maps are put back.
@@ -47,6 +53,7 @@ import numpy as np
 
 from .config import FusionConfig, PlanesConfig, RefineConfig
 from .errors import PatchreconError
+from .fusion.store import MapStore
 from .io.pfm import read_pfm
 from .log import logger
 from .scene import Scene
@@ -60,6 +67,8 @@ SKY_SOURCES = 2
 RECORD = "planes.json"
 FILLS = "planes_step1"
 """Folder of ``depth/`` where the pass keeps step 1's maps for the vote (removed when it ends)."""
+FINISHED = "planes_finished"
+"""Folder of ``depth/`` where the pass keeps the finished maps for the refit (removed when it ends)."""
 
 
 @dataclass(frozen=True)
@@ -195,14 +204,17 @@ def pixel_grid(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def region_planes(support: np.ndarray, labels: np.ndarray, conf: PlanesConfig, rng: np.random.Generator,
-                  blank: np.ndarray, reach: np.ndarray) -> dict[int, np.ndarray]:
+                  blank: np.ndarray, reach: np.ndarray, blank_only: bool = False) -> dict[int, np.ndarray]:
     """The accepted plane (a, b, c) of every region of ``labels`` (H, W) that one fits, from the confirmed
     depth ``support`` (H, W) (0 elsewhere) within 3 px of it; a ``blank`` region (bool per label) only
-    from the support on its edge band and at most ``support_reach`` px inside (``reach`` (H, W))."""
+    from the support on its edge band and at most ``support_reach`` px inside (``reach`` (H, W)).
+    ``blank_only``: the blank regions alone."""
     x, y = pixel_grid(labels.shape)
     near, seed, out = grown(labels), int(rng.integers(2**31)), {}
     for r in np.unique(labels[labels > 0]):
         region_rng = np.random.default_rng((seed, int(r)))  # one region's draws do not move another's
+        if blank_only and not blank[r]:
+            continue
         sup = (near == r) & (support > 0)
         if blank[r]:
             sup &= reach
@@ -381,41 +393,38 @@ class ViewFill:
     """Region → its accepted plane (a, b, c) (``fit_plane``)."""
 
 
-class FillStore:
-    """The step-1 fills of every view, for the vote: in memory, or (``folder``) one ``.npz`` per view
-    there with the last ``capacity`` views read kept (a large scene's maps are not all held)."""
+class ArrayStore:
+    """Named arrays per view: in memory, or (``folder``) one ``.npz`` per view there with the last
+    ``capacity`` views read kept (a large scene's maps are not all held)."""
 
     def __init__(self, folder: Path | None = None, capacity: int = 12):
         self.folder, self.capacity = folder, max(capacity, 2)
-        self._held: dict[int, ViewFill] = {}
+        self._held: dict[int, dict[str, np.ndarray]] = {}
         if folder is not None:
             folder.mkdir(parents=True, exist_ok=True)
 
-    def put(self, i: int, fill: ViewFill) -> None:
+    def __contains__(self, i: int) -> bool:
+        return i in self._held or (self.folder is not None and (self.folder / f"{i}.npz").exists())
+
+    def put_arrays(self, i: int, arrays: dict[str, np.ndarray]) -> None:
         if self.folder is not None:
-            planes = np.array([[r, *p] for r, p in fill.planes.items()], np.float64).reshape(-1, 4)
             with atomic_path(self.folder / f"{i}.npz") as tmp:
                 with open(tmp, "wb") as fh:
-                    np.savez(fh, depth=fill.depth, filled=fill.filled, labels=fill.labels,
-                             support=fill.support, blank=fill.blank, planes=planes)
+                    np.savez(fh, **arrays)
             self._held.pop(i, None)
-        self._keep(i, fill)
+        self._keep(i, arrays)
 
-    def get(self, i: int) -> ViewFill:
+    def get_arrays(self, i: int) -> dict[str, np.ndarray]:
         if i in self._held:
-            fill = self._held.pop(i)
+            arrays = self._held.pop(i)
         else:
             with np.load(self.folder / f"{i}.npz") as z:
-                fill = ViewFill(z["depth"], z["filled"], z["labels"], z["support"], z["blank"],
-                                {int(row[0]): row[1:].copy() for row in z["planes"]})
-        self._keep(i, fill)
-        return fill
+                arrays = {k: z[k] for k in z.files}
+        self._keep(i, arrays)
+        return arrays
 
-    def depth(self, i: int) -> np.ndarray:
-        return self.get(i).depth
-
-    def _keep(self, i: int, fill: ViewFill) -> None:
-        self._held[i] = fill
+    def _keep(self, i: int, arrays: dict[str, np.ndarray]) -> None:
+        self._held[i] = arrays
         while self.folder is not None and len(self._held) > self.capacity:
             self._held.pop(next(iter(self._held)))
 
@@ -424,9 +433,47 @@ class FillStore:
             shutil.rmtree(self.folder, ignore_errors=True)
 
 
-def fill_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: PlanesConfig) -> ViewFill:
-    """Step 1 on view ``i``: its regions' planes (``region_planes``) filled into the network's depth
-    (``store``: a MapStore over the network's maps); the network's depth alone when the planes are off."""
+class FillStore(ArrayStore):
+    """The step-1 fills (``ViewFill``) of every view, for the vote (``ArrayStore``)."""
+
+    def put(self, i: int, fill: ViewFill) -> None:
+        planes = np.array([[r, *p] for r, p in fill.planes.items()], np.float64).reshape(-1, 4)
+        self.put_arrays(i, {"depth": fill.depth, "filled": fill.filled, "labels": fill.labels,
+                            "support": fill.support, "blank": fill.blank, "planes": planes})
+
+    def get(self, i: int) -> ViewFill:
+        z = self.get_arrays(i)
+        return ViewFill(z["depth"], z["filled"], z["labels"], z["support"], z["blank"],
+                        {int(row[0]): row[1:].copy() for row in z["planes"]})
+
+    def depth(self, i: int) -> np.ndarray:
+        return self.get_arrays(i)["depth"]
+
+
+class FinishedMaps(MapStore):
+    """A MapStore whose depth and confidence are the pass's own finished maps (``finished``: an
+    ArrayStore of view → {"depth", "confidence"} (H, W) float32), photos and scene from ``base``."""
+
+    def __init__(self, base: MapStore, finished: ArrayStore):
+        super().__init__(base.ws, base.scene, base.capacity, base.normal_radius)
+        self.finished = finished
+
+    def has_depth(self, i: int) -> bool:
+        return i in self.finished
+
+    def depth(self, i: int) -> np.ndarray:
+        return self._cached("depth", i, lambda: self.finished.get_arrays(i)["depth"])
+
+    def confidence(self, i: int, shape: tuple[int, int]) -> np.ndarray:
+        c = self.finished.get_arrays(i)["confidence"]
+        return c if c.shape == shape else cv2.resize(c, (shape[1], shape[0]), interpolation=cv2.INTER_NEAREST)
+
+
+def fill_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: PlanesConfig,
+              blank_only: bool = False) -> ViewFill:
+    """Step 1 on view ``i``: its regions' planes (``region_planes``; ``blank_only``: the blank regions'
+    alone) filled into the network's depth (``store``: a MapStore over the network's maps, or over
+    the pass's finished maps for the refit); the network's depth alone when the planes are off."""
     from .fusion import validated_depth
 
     view, depth = store.scene.views[i], store.depth(i)
@@ -437,7 +484,7 @@ def fill_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: Pla
     rgb = store.colors(i).reshape(*depth.shape, 3)
     labels = dim_regions_removed(regions(rgb, conf), rgb.max(axis=2), conf.min_brightness)
     blank, reach = region_masks(labels, conf, store.grey(i))
-    planes = region_planes(support, labels, conf, np.random.default_rng(i), blank, reach)
+    planes = region_planes(support, labels, conf, np.random.default_rng(i), blank, reach, blank_only)
     out, filled = depth.copy(), np.zeros(depth.shape, bool)
     fill_planes(out, filled, planes, labels, support, blank, reach, conf, _bounds(view))
     return ViewFill(out, filled, labels, support, blank, planes)
@@ -497,22 +544,62 @@ def sources_among(scene: Scene, views: list[int], num: int) -> dict[int, list[in
 
 
 def completed(store, plan: dict[int, list[int]], fusion: FusionConfig, conf: PlanesConfig,
-              refine: RefineConfig | None = None, fills: FillStore | None = None):
+              refine: RefineConfig | None = None, fills: FillStore | None = None,
+              finished: ArrayStore | None = None):
     """The whole pass over the views of ``plan`` (view → its sources): step 1 on every view, the vote
-    (``plane_vote``, ``planes.vote``), then sky and refinement → yields (view, depth (H, W),
-    confidence (H, W), counts) view by view. ``fills``: where step 1's maps wait (default: memory)."""
+    (``plane_vote``, ``planes.vote``), then sky and refinement, then (``refit``) the blank regions'
+    planes again from the finished maps (``refitted``) → yields (view, depth (H, W), confidence (H, W),
+    counts) view by view. ``fills``: where step 1's maps wait (default: memory); ``finished``: where
+    the finished maps wait for the refit (default: memory)."""
+    fills = fills if fills is not None else FillStore()
+    chosen = _step1(store, plan, fusion, conf, fills, blank_only=False)
+    if not (conf.enabled and conf.refit):
+        for i, sources in plan.items():
+            yield (i, *_finished(store, i, sources, fills, chosen, conf, refine))
+        return
+    finished = finished if finished is not None else ArrayStore()
+    counts = {}
+    for i, sources in plan.items():
+        depth, confidence, counts[i] = _finished(store, i, sources, fills, chosen, conf, refine)
+        finished.put_arrays(i, {"depth": depth, "confidence": confidence})
+    yield from refitted(FinishedMaps(store, finished), plan, fusion, conf, fills, counts)
+
+
+def _step1(store, plan: dict[int, list[int]], fusion: FusionConfig, conf: PlanesConfig, fills: FillStore,
+           blank_only: bool) -> dict[int, dict[int, np.ndarray]]:
+    """Step 1 on every view of ``plan`` into ``fills``, then the vote → its choices (``plane_vote.vote``)."""
     from .plane_vote import vote
 
-    fills = fills if fills is not None else FillStore()
     for i, sources in plan.items():
-        fills.put(i, fill_view(store, i, sources, fusion, conf))
-    chosen = vote(fills, store.scene, plan, conf, fusion) if conf.enabled and conf.vote else {}
-    for i, sources in plan.items():
+        fills.put(i, fill_view(store, i, sources, fusion, conf, blank_only))
+    return vote(fills, store.scene, plan, conf, fusion) if conf.enabled and conf.vote else {}
+
+
+def _finished(store, i: int, sources: list[int], fills: FillStore, chosen: dict, conf: PlanesConfig,
+              refine: RefineConfig | None) -> tuple[np.ndarray, np.ndarray, dict]:
+    fill = fills.get(i)
+    if i in chosen:
+        fill = revoted(store, i, fill, chosen[i], conf)
+    depth, confidence, counts = finish_view(store, i, sources, fill, conf, refine)
+    return depth, confidence, {**counts, "revoted": len(chosen.get(i, {})), "refit": 0}
+
+
+def refitted(store: FinishedMaps, plan: dict[int, list[int]], fusion: FusionConfig, conf: PlanesConfig,
+             fills: FillStore, counts: dict[int, dict]):
+    """The refit: the blank regions' planes fitted again, as in step 1 and the vote, to the edge bands
+    that fusion confirms on the finished maps (``store``: refined, the other views' planes filled in),
+    and their fills replacing the first ones; every other pixel stays as it was finished (the
+    network's depth on a blank region's band is off by its fattening at silhouettes and occluders,
+    and the refinement mends part of that). Yields (view, depth (H, W), confidence (H, W), counts)."""
+    chosen = _step1(store, plan, fusion, conf, fills, blank_only=True)
+    for i in plan:
         fill = fills.get(i)
         if i in chosen:
             fill = revoted(store, i, fill, chosen[i], conf)
-        depth, confidence, counts = finish_view(store, i, sources, fill, conf, refine)
-        yield i, depth, confidence, {**counts, "revoted": len(chosen.get(i, {}))}
+        depth = store.depth(i).copy()
+        again = fill.blank[fill.labels] & (fill.labels > 0) & fill.filled & (depth > 0)
+        depth[again] = fill.depth[again]
+        yield i, depth, store.confidence(i, depth.shape), {**counts[i], "refit": int(again.sum())}
 
 
 def complete_views(store, views: list[int], fusion: FusionConfig, conf: PlanesConfig,
@@ -609,11 +696,12 @@ def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None =
         logger.warning(f"planes: skipped ({e})")
         return {}
     record_path.unlink(missing_ok=True)
-    totals = {"filled": 0, "sky": 0, "refined": 0, "pixels": 0, "revoted": 0}
+    totals = {"filled": 0, "sky": 0, "refined": 0, "pixels": 0, "revoted": 0, "refit": 0}
     fills = FillStore(ws.depth / FILLS, capacity=fusion.num_sources + 2)
+    finished = ArrayStore(ws.depth / FINISHED, capacity=fusion.num_sources + 2)
     try:
         with timed() as info:
-            for i, depth, confidence, counts in completed(store, plan, fusion, conf, refine, fills):
+            for i, depth, confidence, counts in completed(store, plan, fusion, conf, refine, fills, finished):
                 view = scene.views[i]
                 K = view.scaled_K(depth.shape[1], depth.shape[0])
                 write_view(output_paths(ws, view), depth, confidence, K)
@@ -621,13 +709,15 @@ def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None =
                     totals[k] += counts[k]
     finally:
         fills.remove()  # also when interrupted: a rerun starts again from the network's maps
+        finished.remove()
     counts = {"views": len(plan), **{f"{k}_share": totals[k] / max(totals["pixels"], 1)
-                                     for k in ("filled", "sky", "refined")},
+                                     for k in ("filled", "sky", "refined", "refit")},
               "revoted_regions": totals["revoted"], **info}
     write_json_atomic(record_path, {"settings": _settings(conf, fusion, refine), "counts": counts})
     logger.info(f"planes: {len(plan)} views, {counts['filled_share']:.1%} of the pixels from planes, "
                 f"{counts['revoted_regions']} regions' planes changed by the vote, "
                 f"{counts['sky_share']:.1%} sky removed, {counts['refined_share']:.1%} refined, "
+                f"{counts['refit_share']:.1%} from the refit's planes, "
                 f"{info['seconds']:.1f} s")
     ws.update_summary("planes", counts)
     return counts

@@ -155,6 +155,7 @@ def test_pass_completes_blank_surfaces_and_is_undone_when_off(blank_scene):
     record = json.loads((ws.depth / planes.RECORD).read_text())
     assert record["counts"]["views"] == len(scene.views)
     assert not (ws.depth / planes.FILLS).exists()  # step 1's maps are gone with the pass
+    assert not (ws.depth / planes.FINISHED).exists()  # and the finished ones
     # a second call finds its record and writes nothing
     stamp = ws.depth_path(scene.views[0].stem).stat().st_mtime_ns
     planes.main(PlanesConfig(), ws, FusionConfig())
@@ -303,3 +304,33 @@ def test_the_vote_gives_a_region_with_a_wrong_plane_the_plane_the_other_views_ag
     err = np.abs(fixed.depth[m] / gt[m] - 1)  # the wrong plane's fill was 13 % off
     assert np.median(err) < 0.001 and (err < 0.01).mean() > 0.75, (np.median(err), (err < 0.01).mean())
     assert vote(fills, scene, plan, PlanesConfig(vote_min=1.01), FusionConfig()) == {}
+
+
+def test_the_refit_rests_the_blank_planes_on_the_finished_edge_bands(blank_scene):
+    """Finished maps exact on the edge bands (what the refinement mends) with every blank region's
+    pixels 2 % too far (a first plane on a fattened band): the refit brings the blank regions back
+    to the truth and leaves every other pixel as it was finished."""
+    src, ws, scene = blank_scene
+    planes.main(PlanesConfig(), ws, FusionConfig(), overwrite=True)  # the network's maps kept aside
+    store, plan, fills = _step1(ws, scene)
+    finished, blank_px = planes.ArrayStore(), {}
+    for i in plan:
+        f, gt = fills.get(i), read_pfm(src / "gt_depth" / f"{scene.views[i].stem}.pfm")
+        blank_px[i] = f.blank[f.labels] & (f.labels > 0)
+        depth = np.where(blank_px[i], gt * 1.02, gt).astype(np.float32)
+        finished.put_arrays(i, {"depth": depth, "confidence": np.ones_like(depth)})
+    maps = planes.FinishedMaps(store, finished)
+    out = {i: (d, c, n) for i, d, c, n in planes.refitted(maps, plan, FusionConfig(), PlanesConfig(),
+                                                             planes.FillStore(), {i: {} for i in plan})}
+    errors, refit, blank_gt = [], 0, 0
+    for i, (depth, _, counts) in out.items():
+        gt, before = read_pfm(src / "gt_depth" / f"{scene.views[i].stem}.pfm"), maps.depth(i)
+        assert np.array_equal(depth[~blank_px[i]], before[~blank_px[i]])  # nothing else moves
+        m = blank_px[i] & (gt > 0) & (depth != before)
+        errors.append(np.abs(depth[m] / gt[m] - 1))
+        refit, blank_gt = refit + counts["refit"], blank_gt + int((blank_px[i] & (gt > 0)).sum())
+    err = np.concatenate(errors)
+    moved = len(err) / blank_gt
+    assert refit == len(err) and moved > 0.9, (refit, len(err), moved)  # measured 0.98
+    # measured: median 0.07 %, 0.92 within 0.5 % (all were 2 % off)
+    assert np.median(err) < 0.002 and (err < 0.005).mean() > 0.8, (np.median(err), (err < 0.005).mean())
