@@ -50,9 +50,11 @@ MAX_STEPS = 300
 CROPS = ((256, 320), (224, 288), (192, 256), (160, 224), (128, 160))
 """Crop (height, width) candidates, largest first; the first that fits the images and lets the
 planned steps fit the budget is taken (else the smallest)."""
-COMPLETED_VIEW = 1.5
+COMPLETED_VIEW = 1.8
 """Seconds of a depth view with the planes pass and the refinement per second of the network's alone
-(a validation check, a completed pseudo-label; 8 views 320×240 here: 9.5–20 s with, 7.5–20 s without)."""
+(a validation check, a completed pseudo-label). The demo's 12 views 480×360: 27.8 s of network depth
+and 20–22 s of planes pass with its refit (1.8; 11.4 s before the refit: 1.44); 8 views 320×240
+before the refit: 9.5–20 s with, 7.5–20 s without."""
 CHECKS = 1
 """Validations over the planned steps when ``val_every`` is 0: one, after the last step (keep the
 adaptation or the start weights), since a check is a completed depth pass of its views."""
@@ -146,9 +148,9 @@ def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, dept
         >>> p.skip, p.steps, (p.height, p.width), p.val_every
         ('', 46, (128, 160), 46)
         >>> size_adaptation(100, (480, 640), 8.0, 640 * 480, val_views=1).steps  # two checks of 4 views
-        31
+        28
         >>> size_adaptation(100, (480, 640), 8.0, 640 * 480, val_views=1, rounds=2).steps  # and a third
-        23
+        19
     """
     rest = n_views * (view_s + FUSE_S_PER_MPIX * depth_px / 1e6)
     budget = share * rest

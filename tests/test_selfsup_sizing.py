@@ -99,7 +99,7 @@ def test_an_explicit_crop_is_the_crop_the_steps_are_sized_for(tmp_path: Path) ->
     conf.selfsup.height, conf.selfsup.width = 224, 288  # 20 of its steps (2.5 s) overrun the budget
     mine = sz.plan_for(conf, ws, lambda c, w: (1.0, 640 * 480))
     assert (mine.height, mine.width) == (224, 288) and mine.step_s > chosen.step_s
-    assert mine.steps == 19 and mine.skip and mine.steps * mine.step_s <= mine.budget_s
+    assert mine.steps == 18 and mine.skip and mine.steps * mine.step_s <= mine.budget_s
 
 
 def test_the_demo_leaves_its_adaptation_to_the_sizing_which_skips_it_on_its_scene(tmp_path: Path) -> None:
