@@ -538,15 +538,18 @@ class PlanesConfig:
     fills replace the first ones (``planes.refitted``); nothing else changes. The network's depth on
     a blank region's edge band is off where the edge is a silhouette against the far background or
     an occluder's (seed 931 weak: the wall's band +0.3 … +1.7 % per view); the refinement mends part
-    of it (+0.0 … +1.1 %). Measured by rerunning the pass on the shipped network's maps (off → on):
-    selection seed 931 weak within 1 % 0.689 → 0.740, F@2 0.648 → 0.674; facade_weak 0.566 → 0.583,
-    F@2 0.300 → 0.329; report seed 991 weak 0.683 → 0.750, F@2 0.602 → 0.648; facade_weak 0.539 →
-    0.557, F@2 0.241 → 0.262; the six presets without blank regions unchanged (facade: under 0.2 % of its
-    pixels refit). All 8 presets, within 1 % / weak / F@2: 931 0.6229 / 0.4408 / 0.5319 → 0.6315 /
-    0.4669 / 0.5387, 991 0.6104 / 0.4239 / 0.5107 → 0.6210 / 0.4560 / 0.5191. A second whole pass
-    over the finished maps instead (planes on every region and the refinement again) lost within 1 %
-    on every textured preset (931: −0.0136 in all). (Fitting the first planes to the refined depths
-    of their support lost before the bf16 poses were fixed, with ``support_reach`` 2: see ``vote``.)"""
+    of it (+0.0 … +1.1 %). There the wall's plane goes from +0.8 … +1.6 % to +0.5 … +1.2 % (median
+    per view), and the floor's planes tilt less (pixels within 0.3 %: +5 points per view; the same
+    median); most of the gain is in regions that had a plane already. Measured by rerunning the pass
+    on the shipped network's maps (off → on): selection seed 931 weak within 1 % 0.689 → 0.740, F@2
+    0.648 → 0.674; facade_weak 0.566 → 0.583, F@2 0.300 → 0.329; report seed 991 weak 0.683 → 0.750,
+    F@2 0.602 → 0.648; facade_weak 0.539 → 0.557, F@2 0.241 → 0.262; the six presets without blank
+    regions unchanged (facade: under 0.2 % of its pixels refit). All 8 presets, within 1 % / weak /
+    F@2: 931 0.6229 / 0.4408 / 0.5319 → 0.6315 / 0.4669 / 0.5387, 991 0.6104 / 0.4239 / 0.5107 →
+    0.6210 / 0.4560 / 0.5191. A second whole pass over the finished maps instead (planes on every
+    region and the refinement again) lost within 1 % on every textured preset (931: −0.0136 in all).
+    (Fitting the first planes to the refined depths of their support lost before the bf16 poses were
+    fixed, with ``support_reach`` 2: see ``vote``.)"""
     vote_min: float = 0.4
     """Agreement a voted plane needs (``plane_vote.agreement``: the share of the region's (pixel,
     source) pairs within ``fusion.max_depth_error`` of the source's map). Seed 931 (weak): true planes
