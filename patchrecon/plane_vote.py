@@ -69,16 +69,28 @@ def agreement(scene: Scene, depth_of, i: int, shape: tuple[int, int], idx: np.nd
     """Share of (pixel, source) pairs where view ``i``'s pixels ``idx`` (flat, of a map of ``shape``)
     on the plane ``abc`` land within ``tol`` (relative) of the source's depth ``depth_of(j)`` (H_j, W_j);
     pairs that fall outside a source or behind it are not counted (0.0 when none is left)."""
+    return float(agreements(scene, depth_of, i, shape, idx, np.asarray(abc)[None], sources, tol)[0])
+
+
+def agreements(scene: Scene, depth_of, i: int, shape: tuple[int, int], idx: np.ndarray, abcs: np.ndarray,
+               sources: list[int], tol: float, left_out: np.ndarray | None = None) -> np.ndarray:
+    """``agreement`` of C planes ``abcs`` (C, 3) at once → (C,): each source is read and every
+    candidate projected into it in one pass; ``left_out`` (C,) int: a view each candidate is not
+    scored against (its own origin; −1: none)."""
     from .fusion.geometry import inside_image, project, relative_pose
 
     h, w = shape
+    c = len(abcs)
+    left_out = np.full(c, -1) if left_out is None else np.asarray(left_out)
     u, v = (idx % w).astype(np.float64), (idx // w).astype(np.float64)
-    q = abc[0] * u / w + abc[1] * v / w + abc[2]
+    q = abcs[:, :1] * u / w + abcs[:, 1:2] * v / w + abcs[:, 2:3]  # (C, N) inverse depths
     ok = q > 0
     d = np.where(ok, 1.0 / np.where(ok, q, 1.0), 0.0)
     Ki = np.linalg.inv(scene.views[i].scaled_K(w, h))
-    X = (Ki @ np.stack([u, v, np.ones_like(u)])) * d  # (3, N) camera points of view i
-    agree = total = 0
+    rays = Ki @ np.stack([u, v, np.ones_like(u)])  # (3, N)
+    X = (rays[:, None, :] * d[None]).reshape(3, -1)  # (3, C·N) camera points of view i
+    ok = ok.ravel()
+    agree, total = np.zeros(c, np.int64), np.zeros(c, np.int64)
     for j in sources:
         Dj = depth_of(j)
         hj, wj = Dj.shape
@@ -88,9 +100,12 @@ def agreement(scene: Scene, depth_of, i: int, shape: tuple[int, int], idx: np.nd
         inside = ok & inside_image(uj, vj, hj, wj)
         z = P[2, inside]
         dj = Dj[np.rint(vj[inside]).astype(np.int64), np.rint(uj[inside]).astype(np.int64)]
-        agree += int((np.abs(dj - z) < tol * z).sum())
-        total += int(inside.sum())
-    return agree / total if total else 0.0
+        hits = np.zeros(inside.shape, bool)
+        hits[inside] = np.abs(dj - z) < tol * z
+        counted = left_out != j
+        agree += np.where(counted, hits.reshape(c, -1).sum(1), 0)
+        total += np.where(counted, inside.reshape(c, -1).sum(1), 0)
+    return np.where(total > 0, agree / np.maximum(total, 1), 0.0)
 
 
 def choose(scores: dict, own: float | None, conf: PlanesConfig):
@@ -143,13 +158,18 @@ def region_choice(scene: Scene, fills, i: int, r: int, region: np.ndarray, sourc
     idx = np.flatnonzero(region.ravel())
     idx = np.sort(np.random.default_rng((i, r)).choice(idx, size=min(len(idx), SAMPLES), replace=False))
     own_score = None if own is None else agreement(scene, fills.depth, i, shape, idx, own, sources, tol)
-    scores, planes = {}, {}
+    keys, planes = [], []
     for o in sources:
-        others = [s for s in sources if s != o]
         for k, world in enumerate(candidates.get(o, [])):
             abc = plane_in_view(scene.views[i], shape, world)
             if abc is not None:
-                scores[(o, k)] = agreement(scene, fills.depth, i, shape, idx, abc, others, tol)
-                planes[(o, k)] = abc
+                keys.append((o, k))
+                planes.append(abc)
+    if not keys:
+        return None
+    scored = agreements(scene, fills.depth, i, shape, idx, np.array(planes), sources, tol,
+                        np.array([o for o, _ in keys]))
+    scores = dict(zip(keys, scored.tolist(), strict=True))
+    planes = dict(zip(keys, planes, strict=True))
     best = choose(scores, own_score, conf)
     return None if best is None else planes[best]
