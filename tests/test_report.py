@@ -168,6 +168,22 @@ def test_mesh_is_drawn_and_decimated(synthetic, tmp_path):
     assert "mesh (mesh.ply)" not in text  # not listed as missing
 
 
+def test_the_3d_view_carries_every_point_colour_and_the_mesh_vertex_colours(synthetic, tmp_path):
+    from patchrecon.report.figures import scene_figure
+
+    ws = make_workspace(synthetic, tmp_path / "ws", parts=("scene", "fused", "mesh"))
+    c = collect(ws.root, ReportConfig(max_points=500))
+    c.mesh["colors"] = np.tile(np.array([[10, 200, 30]], np.uint8), (len(c.mesh["vertices"]), 1))
+    fig = scene_figure(c, ReportConfig())
+    cloud, mesh = fig["data"][0], fig["data"][1]
+    expected = [f"rgb({r},{g},{b})" for r, g, b in c.cloud["colors"][:len(c.cloud["xyz"])].tolist()]
+    assert len(cloud["marker"]["color"]) == len(c.cloud["xyz"]) > 400
+    assert cloud["marker"]["color"] == expected
+    assert mesh["vertexcolor"] == ["rgb(10,200,30)"] * len(c.mesh["vertices"]) and "color" not in mesh
+    text = write_report(ws.root, conf=ReportConfig(max_points=500)).read_text()
+    assert text.count('"rgb(') >= len(expected) and expected[0] in text
+
+
 def test_unreadable_files_become_warnings_not_a_failure(synthetic, tmp_path):
     ws = make_workspace(synthetic, tmp_path / "ws", parts=("images", "sparse", "scene", "depth", "fused"))
     ws.scene_json.write_text("{not json")

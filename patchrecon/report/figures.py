@@ -49,21 +49,24 @@ def _rgb(colors: np.ndarray | None, n: int) -> list[str] | str:
 
 
 def cloud_trace(cloud: dict):
+    """The cloud's markers, in one grey: ``scene_figure`` puts the per-point colours in after
+    plotly's validation (``_rgb`` gives them)."""
     import plotly.graph_objects as go
 
     xyz = np.asarray(cloud["xyz"], np.float32)
     return go.Scatter3d(x=xyz[:, 0], y=xyz[:, 1], z=xyz[:, 2], mode="markers", hoverinfo="skip",
-                        marker={"size": 2, "color": _rgb(cloud["colors"], len(xyz))},
+                        marker={"size": 2, "color": _rgb(None, 0)},
                         name=f"{cloud['label']} ({len(xyz):,} of {cloud['count']:,} points)")
 
 
 def mesh_trace(mesh: dict, visible: bool | str):
+    """The mesh, light grey: ``scene_figure`` puts its vertex colours (when it has them) in after
+    plotly's validation."""
     import plotly.graph_objects as go
 
     v, f = np.asarray(mesh["vertices"], np.float32), np.asarray(mesh["faces"], np.int32)
-    colors = _rgb(mesh["colors"], len(v)) if mesh["colors"] is not None else None
     return go.Mesh3d(x=v[:, 0], y=v[:, 1], z=v[:, 2], i=f[:, 0], j=f[:, 1], k=f[:, 2],
-                     vertexcolor=colors, color=None if colors else "lightgrey", flatshading=False,
+                     color="lightgrey", flatshading=False,
                      hoverinfo="skip", showlegend=True, visible=visible,
                      name=f"mesh ({len(f):,} of {mesh['faces_total']:,} triangles)")
 
@@ -94,15 +97,22 @@ def view_from_cameras(views: list[ViewEntry]) -> dict:
             "eye": dict(zip("xyz", eye.tolist(), strict=True))}
 
 
-def scene_figure(contents: Contents, conf: ReportConfig):
-    """The 3D view: fused cloud (or SfM points), the mesh (legend toggle), the camera frusta."""
+def scene_figure(contents: Contents, conf: ReportConfig) -> dict:
+    """The 3D view: fused cloud (or SfM points), the mesh (legend toggle), the camera frusta, as a
+    plotly figure dict (``html.figure_div`` renders it unvalidated). The per-point and per-vertex
+    colours go into the dict after plotly has validated the rest: its check of 80 k colour strings
+    took 7.4 s of the demo's 12 s report on the 2-core machine, the dict takes them as they are."""
     import plotly.graph_objects as go
 
-    traces = []
+    traces, colors = [], {}  # trace index → (key, colour strings)
     if contents.cloud is not None:
+        colors[len(traces)] = ("marker", _rgb(contents.cloud["colors"], len(contents.cloud["xyz"])))
         traces.append(cloud_trace(contents.cloud))
-    if contents.mesh is not None:
-        traces.append(mesh_trace(contents.mesh, "legendonly" if traces else True))
+    mesh = contents.mesh
+    if mesh is not None:
+        if mesh["colors"] is not None:
+            colors[len(traces)] = ("vertexcolor", _rgb(mesh["colors"], len(mesh["vertices"])))
+        traces.append(mesh_trace(mesh, "legendonly" if traces else True))
     if contents.views:
         traces += camera_traces(contents.views, conf.frustum_scale * scene_extent(contents))
     fig = go.Figure(traces)
@@ -114,7 +124,15 @@ def scene_figure(contents: Contents, conf: ReportConfig):
                       legend={"x": 0.01, "y": 0.99, "bgcolor": "rgba(255,255,255,0.7)"},
                       paper_bgcolor="white", title_font_size=12,
                       title="drag to rotate, scroll to zoom; click a legend entry to toggle")
-    return fig
+    out = fig.to_dict()
+    for k, (key, values) in colors.items():
+        trace = out["data"][k]
+        if key == "marker":
+            trace["marker"]["color"] = values
+        else:
+            trace.pop("color", None)
+            trace["vertexcolor"] = values
+    return out
 
 
 def loss_figure(rows: list[dict]):

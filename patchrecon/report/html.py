@@ -70,8 +70,12 @@ def _cell(c: object) -> str:
 
 
 def figure_div(fig, div_id: str) -> str:
-    """A plotly figure as a div + script (plotly.js itself is in the page head)."""
-    body = fig.to_html(full_html=False, include_plotlyjs=False, config=PLOTLY_CONFIG, div_id=div_id)
+    """A plotly figure (or a figure dict, rendered as it is: ``figures.scene_figure``) as a div +
+    script (plotly.js itself is in the page head)."""
+    import plotly.io as pio
+
+    body = pio.to_html(fig, validate=False, full_html=False, include_plotlyjs=False, config=PLOTLY_CONFIG,
+                       div_id=div_id)
     return f'<div class="plot">{body}</div>'
 
 
