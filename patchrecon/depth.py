@@ -31,6 +31,8 @@ from .executor import Executor, open_executor
 from .io.colmap_dense import dense_map_name, write_colmap_array
 from .io.pfm import write_pfm
 from .log import console, logger
+from .models import fasttaps
+from .models.mvsnet import FeatureCache
 from .normals import normals_from_depth
 from .runtime import autocast, bf16_supported, load_weights, setup_device
 from .scene import Scene, View
@@ -60,6 +62,8 @@ class ViewInputs:
     """(3, 3) float64 intrinsics of the depth map."""
     pixel_range: tuple[np.ndarray, np.ndarray] | None = None
     """Per-pixel (near, far), each (h, w) float32 (``DepthConfig.ground_prior``), or None."""
+    views: tuple[int, ...] = ()
+    """The scene's index of each of the V views (the network's feature cache names them so)."""
 
     @property
     def bounds(self) -> tuple:
@@ -149,13 +153,14 @@ def view_inputs(ws: Workspace, scene: Scene, i: int, conf: DepthConfig,
     ref = _load(ws, view, size)
     if ref is None:
         raise UnusableView(f"{view.name}: image unreadable")
-    group = [(ref, view)]
+    group, views = [(ref, view)], [i]
     for j in view.sources:
         if len(group) >= max(2, conf.num_views):
             break
         src = _load(ws, scene.views[j], size) if 0 <= j < len(scene.views) and j != i else None
         if src is not None:
             group.append((src, scene.views[j]))
+            views.append(j)
     if len(group) < 2:
         raise UnusableView(f"{view.name}: no usable source view")
     rng = (view.depth_min, view.depth_max)
@@ -172,7 +177,7 @@ def view_inputs(ws: Workspace, scene: Scene, i: int, conf: DepthConfig,
     rng = (float(rng[0]), float(rng[1]))
     plane = scene.meta.get("ground") if conf.ground_prior else None
     pixel = ground_range(view, size, group[0][0][1], plane, rng, conf.ground_margin) if plane else None
-    return ViewInputs(images, K, E, rng, size, group[0][0][1], pixel)
+    return ViewInputs(images, K, E, rng, size, group[0][0][1], pixel, tuple(views))
 
 
 @torch.inference_mode()
@@ -188,8 +193,10 @@ def predict(model: torch.nn.Module, inp: ViewInputs, device: torch.device, bf16:
         lo, hi = (torch.tensor([x], device=device) for x in inp.depth_range)
     else:  # padded like the images (view_inputs), to the same (Hp, Wp)
         lo, hi = (pad_to_multiple(torch.from_numpy(r)[None], 32)[0].to(device) for r in inp.pixel_range)
+    keys = inp.views if getattr(model, "feature_cache", None) is not None and inp.views else None
     with autocast(device, bf16):
-        out = model(inp.images.to(device), inp.K.to(device), inp.cam_from_world.to(device), lo, hi)
+        out = model(inp.images.to(device), inp.K.to(device), inp.cam_from_world.to(device), lo, hi,
+                    view_keys=keys)
     h, w = inp.size
     depth = out["depth"][0, :h, :w].float().cpu().numpy()
     conf = stage_confidence(out, (h, w)) if confidence == "stages" else out["confidence"][0, :h, :w]
@@ -246,6 +253,8 @@ class DepthJob:
     bf16: bool
     fallback: tuple[float, float] | None
     """The scene's depth range, for views without their own."""
+    compiled: bool = False
+    """The sweeps use the compiled sampling kernels (``use_compiled_kernels``); set in each worker."""
 
 
 def depth_view(job: DepthJob, i: int) -> dict:
@@ -255,6 +264,7 @@ def depth_view(job: DepthJob, i: int) -> dict:
         inp = view_inputs(job.ws, job.scene, i, job.conf, job.fallback)
     except UnusableView as e:
         return {"skipped": str(e)}
+    fasttaps.set_enabled(job.compiled)
     depth, confidence = predict(job.model, inp, job.device, job.bf16, job.conf.confidence)
     dropped = drop_out_of_range(depth, confidence, inp.bounds, job.conf.keep_out_of_range)
     planes.forget_network_maps(job.ws, job.scene.views[i].stem)
@@ -295,7 +305,11 @@ def _run(conf: DepthConfig, model_conf: ModelConfig, ws: Workspace, scene: Scene
     device = setup_device(conf.device)
     w = load_weights(conf.weights, model_conf, ws.checkpoints)
     bf16 = conf.bf16 and bf16_supported(device)
-    job = DepthJob(ws, scene, conf, w.model.to(device).eval(), device, bf16, scene_range(scene))
+    sizes = [depth_size(scene.views[i], conf.max_image_size) for i in todo]
+    compiled = use_compiled_kernels(model_conf, conf, sizes)
+    model = w.model.to(device).eval()
+    model.feature_cache = FeatureCache(conf.feature_cache_mb) if conf.feature_cache_mb > 0 else None
+    job = DepthJob(ws, scene, conf, model, device, bf16, scene_range(scene), compiled)
     skipped, lost, reason, dropped = [], [], "", 0
     logger.info(f"depth for {len(todo)} of {len(scene)} views, N1 = {conf.num_views}, weights {w.source}, "
                 f"bf16 {'on' if bf16 else 'off'}, executor {ex.name}")
@@ -319,6 +333,20 @@ def _run(conf: DepthConfig, model_conf: ModelConfig, ws: Workspace, scene: Scene
             "lost": lost, "lost_reason": reason, "executor": ex.name, "weights": w.source,
             "num_views": conf.num_views, "out_of_range_pixels": dropped,
             "notes": [w.note] if w.note else []}
+
+
+def use_compiled_kernels(model_conf: ModelConfig, conf: DepthConfig, sizes: list[tuple[int, int]]) -> bool:
+    """Whether depth maps of ``sizes`` ((h, w) each) are swept with the compiled sampling kernels:
+    ``model_conf.compile_taps`` and at least ``conf.compile_min_pixels`` in all (below, compiling costs
+    more than it saves); the choice is applied in this process (``fasttaps.set_enabled``).
+
+    Example:
+        >>> use_compiled_kernels(ModelConfig(), DepthConfig(), [(360, 480)] * 12)
+        False
+    """
+    on = bool(model_conf.compile_taps) and sum(h * w for h, w in sizes) >= conf.compile_min_pixels
+    fasttaps.set_enabled(on)
+    return on
 
 
 def drop_out_of_range(depth: np.ndarray, conf: np.ndarray, rng: tuple,

@@ -15,6 +15,7 @@ from patchrecon.config import DepthConfig
 from patchrecon.io.colmap_dense import read_colmap_array
 from patchrecon.io.pfm import read_pfm
 from patchrecon.scene import Scene
+from patchrecon.workspace import Workspace
 from tests.test_data import make_plane_scene
 from tests.test_train import tiny_conf
 
@@ -127,3 +128,47 @@ def test_scene_without_sources_gets_geometric_ones(tmp_path: Path) -> None:
     ws = make_plane_scene(tmp_path / "nosrc", n_views=3, sources=False)
     dp.main(_conf(), tiny_conf().model, ws)
     assert json.loads((ws / "summary.json").read_text())["depth"]["computed"] == 3
+
+
+def test_the_compiled_kernels_are_used_on_large_runs_only(monkeypatch: pytest.MonkeyPatch) -> None:
+    """Compiling costs a process 6–17 s and saves under a tenth of a view's time: the demo's 12 views of
+    480×360 (2.1 Mpx) stay eager, 100 views of 1600×1200 (192 Mpx) are compiled, never with
+    ``model.compile_taps`` off; the choice is applied in the process."""
+    from patchrecon.config import ModelConfig
+    from patchrecon.models import fasttaps
+
+    monkeypatch.setitem(fasttaps._STATE, "enabled", True)
+    assert not dp.use_compiled_kernels(ModelConfig(), DepthConfig(), [(360, 480)] * 12)
+    assert not fasttaps._STATE["enabled"]
+    assert dp.use_compiled_kernels(ModelConfig(), DepthConfig(), [(1200, 1600)] * 100)
+    assert fasttaps._STATE["enabled"]
+    assert not dp.use_compiled_kernels(ModelConfig(compile_taps=False), DepthConfig(), [(1200, 1600)] * 100)
+    small = DepthConfig(compile_min_pixels=2_000_000)
+    assert dp.use_compiled_kernels(ModelConfig(), small, [(360, 480)] * 12)
+
+
+def test_the_feature_cache_gives_the_same_maps_and_computes_each_view_once(ws: Path) -> None:
+    """Each view's 2D features are computed once for all the references that take it as a source,
+    and the maps are those of a recomputation for every reference, bit for bit; the cache keeps to
+    its budget (least recently used dropped)."""
+    from patchrecon.models.mvsnet import FeatureCache
+    from patchrecon.runtime import load_weights
+
+    conf = _conf()
+    scene = Scene.from_json(ws / "scene.json")
+    dp.fill_sources(scene, conf.num_views - 1)
+    model = load_weights("none", tiny_conf().model).model.eval()
+    inputs = [dp.view_inputs(Workspace(ws), scene, i, conf, dp.scene_range(scene)) for i in range(len(scene))]
+    plain = [dp.predict(model, inp, torch.device("cpu"), False) for inp in inputs]
+    model.feature_cache = cache = FeatureCache(512)
+    cached = [dp.predict(model, inp, torch.device("cpu"), False) for inp in inputs]
+    for (d0, c0), (d1, c1) in zip(plain, cached, strict=True):
+        np.testing.assert_array_equal(d0, d1)
+        np.testing.assert_array_equal(c0, c1)
+    used = sum(len(inp.views) for inp in inputs)
+    assert cache.misses == len(scene.views) and cache.hits == used - len(scene.views) > 0
+    one_view = cache.nbytes() / len(scene.views)
+    small = FeatureCache(1.5 * one_view / 2**20)
+    for k in range(3):
+        small.put(k, next(iter(cache._held.values())))
+    assert small.nbytes() <= small.budget and list(small._held) == [2]

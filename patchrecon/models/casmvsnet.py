@@ -78,11 +78,13 @@ class CascadeMVSNet(MVSBase):
         if self.channels_last:
             to_channels_last(self)
 
-    def forward(self, images, K, cam_from_world, depth_min, depth_max) -> dict:
-        """See the module docstring. Returns depth / confidence (B, H, W) and the stages coarse→fine."""
+    def forward(self, images, K, cam_from_world, depth_min, depth_max, view_keys: tuple | None = None
+                ) -> dict:
+        """See the module docstring (``view_keys``: ``MVSBase.view_features``). Returns depth /
+        confidence (B, H, W) and the stages coarse→fine."""
         conf = self.conf
         inp = prepare_inputs(images, K, cam_from_world, depth_min, depth_max)
-        feats = self.view_features(self.features, inp.images)
+        feats = self.view_features(self.features, inp.images, view_keys)
         inverse = spacing.inverse_mask(conf, inp.depth_min, inp.depth_max)
         stages, prev = [], None
         for k, scale in enumerate(self.scales):

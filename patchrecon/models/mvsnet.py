@@ -99,6 +99,35 @@ def prepare_inputs(images, K, cam_from_world, depth_min, depth_max) -> Inputs:
     return Inputs(x, K.float(), T, lo.flatten(1).amin(1), hi.flatten(1).amax(1), (H, W), pixel)
 
 
+class FeatureCache:
+    """The 2D features of the views a depth job has seen, kept for the next references that use them
+    as sources (each view is the source of several): least recently used dropped first, at most
+    ``budget_mb`` MiB held. Only in inference (``MVSBase.view_features`` with ``view_keys``): the
+    features of an image do not depend on the other views, so the maps are the same bit for bit."""
+
+    def __init__(self, budget_mb: float):
+        self.budget = int(budget_mb * 2**20)
+        self._held: dict = {}
+        self.hits = self.misses = 0
+
+    def get(self, key) -> list[torch.Tensor] | None:
+        feats = self._held.pop(key, None)
+        if feats is None:
+            self.misses += 1
+            return None
+        self.hits += 1
+        self._held[key] = feats
+        return feats
+
+    def put(self, key, feats: list[torch.Tensor]) -> None:
+        self._held[key] = feats
+        while self._held and self.nbytes() > self.budget:
+            self._held.pop(next(iter(self._held)))
+
+    def nbytes(self) -> int:
+        return sum(f.numel() * f.element_size() for feats in self._held.values() for f in feats)
+
+
 class MVSBase(nn.Module):
     """Shared machinery: per-view features, one cost-volume stage, output assembly."""
 
@@ -106,20 +135,29 @@ class MVSBase(nn.Module):
         super().__init__()
         self.conf = conf
         self.channels_last = conf.channels_last
+        self.feature_cache: FeatureCache | None = None
+        """Set by the depth stage (``depth.DepthJob``); forward's ``view_keys`` then name the views."""
         fasttaps.set_enabled(conf.compile_taps)
 
-    def view_features(self, feature_net: nn.Module, images: torch.Tensor) -> list[list[torch.Tensor]]:
-        """Run the 2D net view by view (bounded memory): [stage][view] → (B, C_k, h_k, w_k)."""
-        per_stage: list[list[torch.Tensor]] = []
+    def view_features(self, feature_net: nn.Module, images: torch.Tensor,
+                      view_keys: tuple | None = None) -> list[list[torch.Tensor]]:
+        """Run the 2D net view by view (bounded memory): [stage][view] → (B, C_k, h_k, w_k). With
+        ``view_keys`` (one hashable per view), a ``feature_cache`` and no autograd, a view's features
+        come from the cache when it holds them (same image size and precision)."""
+        cache = self.feature_cache if view_keys is not None and not torch.is_grad_enabled() else None
+        per_view = []
         for v in range(images.shape[1]):
             x = images[:, v]
-            if self.channels_last:
-                x = x.contiguous(memory_format=torch.channels_last)
-            for k, f in enumerate(feature_net(x)):
-                if v == 0:
-                    per_stage.append([])
-                per_stage[k].append(f)
-        return per_stage
+            key = None if cache is None else (view_keys[v], tuple(x.shape), torch.is_autocast_enabled("cpu"))
+            feats = None if cache is None else cache.get(key)
+            if feats is None:
+                if self.channels_last:
+                    x = x.contiguous(memory_format=torch.channels_last)
+                feats = list(feature_net(x))
+                if cache is not None:
+                    cache.put(key, feats)
+            per_view.append(feats)
+        return [list(stage) for stage in zip(*per_view, strict=True)]
 
     def stage(self, feats, K_ref, K_src, T, hyps, reg: nn.Module, inverse: torch.Tensor) -> dict:
         """One plane sweep: variance volume → 3D U-Net → softmax → depth and confidence.
@@ -172,10 +210,12 @@ class MVSNet(MVSBase):
         if self.channels_last:
             to_channels_last(self)
 
-    def forward(self, images, K, cam_from_world, depth_min, depth_max) -> dict:
-        """See the module docstring; returns depth / confidence (B, H, W) and one stage at 1/4."""
+    def forward(self, images, K, cam_from_world, depth_min, depth_max, view_keys: tuple | None = None
+                ) -> dict:
+        """See the module docstring (``view_keys``: ``view_features``); returns depth / confidence
+        (B, H, W) and one stage at 1/4."""
         inp = prepare_inputs(images, K, cam_from_world, depth_min, depth_max)
-        feats = self.view_features(self.features, inp.images)[0]
+        feats = self.view_features(self.features, inp.images, view_keys)[0]
         h, w = feats[0].shape[-2:]
         Ks = scale_intrinsics(inp.K, 0.25)
         inverse = spacing.inverse_mask(self.conf, inp.depth_min, inp.depth_max)
