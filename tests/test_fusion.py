@@ -320,6 +320,12 @@ def test_validated_depth_maps_are_the_kept_pixels_with_their_support(tmp_path):
     raw = np.abs(read_pfm(ws.depth_path("view_000"))[kept] / gt[kept] - 1)
     fused = np.abs(depth[kept] / gt[kept] - 1)
     assert np.median(fused) < 0.7 * np.median(raw)  # averaged over the agreeing views
+    # the depth-only path (no colours, normals, marks) is fusion's own verdict, depth for depth
+    cloud, full = fusion.fuse_view(store, 0, scene.views[0].sources, conf)
+    z = (cloud.xyz @ scene.views[0].R.T + scene.views[0].t)[:, 2]
+    np.testing.assert_array_equal(kept.ravel(), full)
+    np.testing.assert_array_equal(depth.ravel()[full], z.astype(np.float32))
+    np.testing.assert_array_equal(views.ravel()[full], cloud.views)
 
 
 def test_black_pixels_carry_no_signal_and_are_not_fused(tmp_path):

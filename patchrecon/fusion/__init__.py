@@ -66,7 +66,9 @@ def validated_depth(store: MapStore, i: int, sources: list[int],
     supporting views (H, W) int32, the reference included, 0 where not kept). No merging: every
     pixel that passes the rule is in it (pseudo-labels for self-training)."""
     view, depth = store.scene.views[i], store.depth(i)
-    cloud, kept = fuse_view(store, i, sources, conf)
+    part = view_part(store, i, sources, conf, attributes=False)
+    cloud, kept = part.cloud, np.zeros(part.size, bool)
+    kept[part.pixels] = True
     out_d = np.zeros(depth.size, np.float32)
     out_v = np.zeros(depth.size, np.int32)
     z = (cloud.xyz @ view.R.T + view.t)[:, 2]

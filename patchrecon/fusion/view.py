@@ -52,16 +52,18 @@ class ViewPart:
     no_image: list[str] = field(default_factory=list)
 
 
-def view_part(store: MapStore, i: int, sources: list[int], conf: FusionConfig) -> ViewPart:
+def view_part(store: MapStore, i: int, sources: list[int], conf: FusionConfig,
+              attributes: bool = True) -> ViewPart:
     """Every point of reference ``i`` that passes the rule against ``sources`` (no pixel skipped);
-    marks only when ``conf.merge``."""
+    marks only when ``conf.merge``. ``attributes`` False: the points' depths and view counts alone
+    (colours 0, normals the reversed rays, no marks; ``validated_depth``), for a third less time."""
     view, depth = store.scene.views[i], store.depth(i)
     K = view_K(view, depth)
     candidates = (depth > 0) & (store.confidence(i, depth.shape) > conf.conf_threshold)
     candidates = candidates.reshape(-1) & store.has_signal(i, conf.min_signal)
     src = [_source(store, s, view) for s in sources]
     idx_all = np.flatnonzero(candidates)
-    chunks = [_fuse_chunk(store, i, K, depth, idx_all[a:a + CHUNK], src, conf)
+    chunks = [_fuse_chunk(store, i, K, depth, idx_all[a:a + CHUNK], src, conf, attributes)
               for a in range(0, len(idx_all), CHUNK)]
     return _concat(i, depth.size, chunks)
 
@@ -82,8 +84,10 @@ def _source(store: MapStore, s: int, ref: View) -> Source:
 
 
 def _fuse_chunk(store: MapStore, i: int, K: np.ndarray, depth: np.ndarray, idx: np.ndarray,
-                sources: list[Source], conf: FusionConfig) -> tuple[Cloud, np.ndarray, list[Mark]]:
-    """The kept points among the reference pixels ``idx`` (N,), their flat indices, their marks."""
+                sources: list[Source], conf: FusionConfig,
+                attributes: bool = True) -> tuple[Cloud, np.ndarray, list[Mark]]:
+    """The kept points among the reference pixels ``idx`` (N,), their flat indices, their marks
+    (``attributes``: see ``view_part``)."""
     u, v, P = reference_points(depth, K, idx)
     limit = reproj_limit(conf.max_reproj_error, K, depth.shape[1], conf.reproj_focal_scale)
     trips = [round_trip(P, u, v, K, s, limit, conf.max_depth_error, conf.occlusion_margin) for s in sources]
@@ -96,15 +100,18 @@ def _fuse_chunk(store: MapStore, i: int, K: np.ndarray, depth: np.ndarray, idx: 
     ref_footprint = P[2] / np.float32(np.sqrt(abs(K[0, 0] * K[1, 1])))
     count = np.ones(len(ref_idx), np.int32)
     depth_sum = P[2].astype(np.float64)
-    colors = store.colors(i)[ref_idx].astype(np.float32)
-    normals = store.normals(i)[ref_idx].copy()
+    n = len(ref_idx)
+    colors = store.colors(i)[ref_idx].astype(np.float32) if attributes else np.zeros((n, 3), np.float32)
+    normals = store.normals(i)[ref_idx].copy() if attributes else np.zeros((n, 3), np.float32)
     marks = []
     for s, t, a in zip(sources, trips, agree, strict=True):
         if not a.any():
             continue
-        uv, pix = t.uv[:, keep], t.pixel[keep]
         count += a
         depth_sum += np.where(a, t.depth[keep], 0)
+        if not attributes:
+            continue
+        uv, pix = t.uv[:, keep], t.pixel[keep]
         colors[a] += sample_colors(store.colors(s.index), s.depth.shape, uv[0, a], uv[1, a])
         normals[a] += store.normals(s.index)[pix[a]]
         if conf.merge:  # a source that sees the surface finer keeps its own, denser points
