@@ -29,6 +29,7 @@ import numpy as np
 
 from .config import FusionConfig, PlanesConfig
 from .scene import Scene, View
+from .utils import per_view
 
 SAMPLES = 1500
 """Pixels of a region its candidates are scored on (all of them in a smaller region)."""
@@ -135,17 +136,19 @@ def vote(fills, scene: Scene, plan: dict[int, list[int]], conf: PlanesConfig,
         f = fills.get(i)
         candidates[i] = [p for p in (world_plane(scene.views[i], f.depth.shape, abc)
                                      for r, abc in f.planes.items() if f.blank[r]) if p is not None]
-    out: dict[int, dict[int, np.ndarray]] = {}
-    for i, sources in plan.items():
-        f = fills.get(i)
+    def view_choices(i: int) -> dict[int, np.ndarray]:
+        f, chosen = fills.get(i), {}
         for r in np.unique(f.labels[f.labels > 0]):
             region = f.labels == r
             if not f.blank[r] or (conf.skip_top and region[0].any()):
                 continue
-            plane = region_choice(scene, fills, i, int(r), region, sources, candidates, conf, tol)
+            plane = region_choice(scene, fills, i, int(r), region, plan[i], candidates, conf, tol)
             if plane is not None:
-                out.setdefault(i, {})[int(r)] = plane
-    return out
+                chosen[int(r)] = plane
+        return chosen
+
+    views = list(plan)
+    return {i: c for i, c in zip(views, per_view(view_choices, views), strict=True) if c}
 
 
 def region_choice(scene: Scene, fills, i: int, r: int, region: np.ndarray, sources: list[int],

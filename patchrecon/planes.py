@@ -45,6 +45,7 @@ from __future__ import annotations
 import dataclasses
 import json
 import shutil
+import threading
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -57,7 +58,7 @@ from .fusion.store import MapStore
 from .io.pfm import read_pfm
 from .log import logger
 from .scene import Scene
-from .utils import timed
+from .utils import per_view, timed
 from .workspace import Workspace, atomic_path, write_json_atomic
 
 SUPPORT_RADIUS = 3
@@ -400,6 +401,7 @@ class ArrayStore:
     def __init__(self, folder: Path | None = None, capacity: int = 12):
         self.folder, self.capacity = folder, max(capacity, 2)
         self._held: dict[int, dict[str, np.ndarray]] = {}
+        self._lock = threading.Lock()  # the pass's views run on threads (``per_view``)
         if folder is not None:
             folder.mkdir(parents=True, exist_ok=True)
 
@@ -411,16 +413,20 @@ class ArrayStore:
             with atomic_path(self.folder / f"{i}.npz") as tmp:
                 with open(tmp, "wb") as fh:
                     np.savez(fh, **arrays)
+        with self._lock:
             self._held.pop(i, None)
-        self._keep(i, arrays)
+            self._keep(i, arrays)
 
     def get_arrays(self, i: int) -> dict[str, np.ndarray]:
-        if i in self._held:
-            arrays = self._held.pop(i)
-        else:
-            with np.load(self.folder / f"{i}.npz") as z:
-                arrays = {k: z[k] for k in z.files}
-        self._keep(i, arrays)
+        with self._lock:
+            arrays = self._held.pop(i, None)
+            if arrays is not None:
+                self._keep(i, arrays)
+                return arrays
+        with np.load(self.folder / f"{i}.npz") as z:
+            arrays = {k: z[k] for k in z.files}
+        with self._lock:
+            self._keep(i, arrays)
         return arrays
 
     def _keep(self, i: int, arrays: dict[str, np.ndarray]) -> None:
@@ -554,13 +560,14 @@ def completed(store, plan: dict[int, list[int]], fusion: FusionConfig, conf: Pla
     fills = fills if fills is not None else FillStore()
     chosen = _step1(store, plan, fusion, conf, fills, blank_only=False)
     if not (conf.enabled and conf.refit):
-        for i, sources in plan.items():
-            yield (i, *_finished(store, i, sources, fills, chosen, conf, refine))
+        done = per_view(lambda i: _finished(store, i, plan[i], fills, chosen, conf, refine), list(plan))
+        for i, result in zip(plan, done, strict=True):
+            yield (i, *result)
         return
     finished = finished if finished is not None else ArrayStore()
     counts = {}
-    for i, sources in plan.items():
-        depth, confidence, counts[i] = _finished(store, i, sources, fills, chosen, conf, refine)
+    done = per_view(lambda i: _finished(store, i, plan[i], fills, chosen, conf, refine), list(plan))
+    for i, (depth, confidence, counts[i]) in zip(plan, done, strict=True):
         finished.put_arrays(i, {"depth": depth, "confidence": confidence})
     yield from refitted(FinishedMaps(store, finished), plan, fusion, conf, fills, counts)
 
@@ -570,8 +577,9 @@ def _step1(store, plan: dict[int, list[int]], fusion: FusionConfig, conf: Planes
     """Step 1 on every view of ``plan`` into ``fills``, then the vote → its choices (``plane_vote.vote``)."""
     from .plane_vote import vote
 
-    for i, sources in plan.items():
-        fills.put(i, fill_view(store, i, sources, fusion, conf, blank_only))
+    done = per_view(lambda i: fill_view(store, i, plan[i], fusion, conf, blank_only), list(plan))
+    for i, fill in zip(plan, done, strict=True):
+        fills.put(i, fill)
     return vote(fills, store.scene, plan, conf, fusion) if conf.enabled and conf.vote else {}
 
 

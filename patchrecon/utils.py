@@ -1,12 +1,15 @@
-"""Small shared helpers: peak memory, timing, seeding, listing photos."""
+"""Small shared helpers: peak memory, timing, seeding, listing photos, per-view threads."""
 
 from __future__ import annotations
 
+import os
 import random
 import resource
 import sys
 import time
-from collections.abc import Iterator
+from collections import deque
+from collections.abc import Callable, Iterator
+from concurrent.futures import ThreadPoolExecutor
 from contextlib import contextmanager
 from pathlib import Path
 
@@ -46,3 +49,27 @@ def seed_everything(seed: int) -> None:
 def list_images(folder: Path) -> list[Path]:
     """Image files directly inside ``folder`` (by extension), sorted by name; other files ignored."""
     return sorted(p for p in Path(folder).iterdir() if p.is_file() and p.suffix.lower() in IMAGE_EXTS)
+
+
+def per_view(fn: Callable, views: list[int], threads: int | None = None) -> Iterator:
+    """``fn(i)`` for each of ``views``, yielded in their order, worked on ``threads`` threads (default:
+    one per core; at most ``threads`` + 1 views in flight, so memory stays bounded). For per-view
+    numpy / OpenCV work whose result depends only on what it reads: their loops release the GIL,
+    and the results are those of the plain loop. An exception in ``fn`` is raised at its view.
+
+    Example:
+        >>> list(per_view(lambda i: i * i, [3, 1, 2], threads=2))
+        [9, 1, 4]
+    """
+    threads = threads or min(len(views), os.cpu_count() or 1)
+    if threads <= 1:
+        yield from map(fn, views)
+        return
+    with ThreadPoolExecutor(threads) as pool:
+        pending = deque()
+        for i in views:
+            pending.append(pool.submit(fn, i))
+            if len(pending) > threads:
+                yield pending.popleft().result()
+        while pending:
+            yield pending.popleft().result()

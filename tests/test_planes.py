@@ -179,6 +179,23 @@ def test_pass_reruns_for_maps_the_depth_stage_rewrote(blank_scene):
     assert not np.array_equal(read_pfm(ws.depth_path(stem)), fresh)  # completed again
 
 
+def test_the_pass_on_threads_gives_the_maps_of_one_thread(blank_scene, monkeypatch):
+    """Its views are worked two at a time (``utils.per_view``): the maps are those of one thread,
+    bit for bit, with the refinement and the refit on."""
+    import patchrecon.utils
+    from patchrecon.config import RefineConfig
+
+    src, ws, scene = blank_scene
+    maps = {}
+    for cores in (1, 2):
+        monkeypatch.setattr(patchrecon.utils.os, "cpu_count", lambda cores=cores: cores)
+        planes.main(PlanesConfig(), ws, FusionConfig(), overwrite=True, refine=RefineConfig(enabled=True))
+        maps[cores] = {v.stem: read_pfm(ws.depth_path(v.stem)) for v in scene.views}
+    assert any((m > 0).any() for m in maps[1].values())
+    for stem, depth in maps[1].items():
+        assert np.array_equal(depth, maps[2][stem]), stem
+
+
 def _pair(at_infinity: bool, baseline: float = 0.5, period: float = 9.0):
     """Two views ``baseline`` apart (view 1 also turned by 3 degrees) of a smooth texture f (``period``
     px along x in view 0), either at infinity

@@ -3,6 +3,7 @@ read lazily and cached LRU (a reference and its sources stay in memory, not the 
 
 from __future__ import annotations
 
+import threading
 from collections import OrderedDict
 
 import cv2
@@ -27,6 +28,7 @@ class MapStore:
         self.ws, self.scene, self.capacity = ws, scene, max(capacity, 2)
         self.normal_radius = normal_radius
         self._cache: OrderedDict[tuple[str, int], np.ndarray] = OrderedDict()
+        self._lock = threading.Lock()  # views may be worked on threads (``planes.per_view``)
         self.no_confidence: list[str] = []
         self.no_image: list[str] = []
 
@@ -35,13 +37,15 @@ class MapStore:
 
     def _cached(self, kind: str, i: int, make) -> np.ndarray:
         key = (kind, i)
-        if key in self._cache:
-            self._cache.move_to_end(key)
-            return self._cache[key]
-        value = make()
-        self._cache[key] = value
-        while len(self._cache) > 3 * self.capacity:
-            self._cache.popitem(last=False)
+        with self._lock:
+            if key in self._cache:
+                self._cache.move_to_end(key)
+                return self._cache[key]
+        value = make()  # outside the lock: two threads may both make it, the same value
+        with self._lock:
+            self._cache[key] = value
+            while len(self._cache) > 3 * self.capacity:
+                self._cache.popitem(last=False)
         return value
 
     def depth(self, i: int) -> np.ndarray:
