@@ -594,15 +594,16 @@ class DepthConfig:
     """The sweeps use the compiled sampling kernels (``model.compile_taps``, ``models/fasttaps.py``)
     only when the depth maps to compute hold at least this many pixels in all: compiling costs the
     process 6–10 s with Inductor's disk cache warm and 17 s cold, and saved at most a tenth of a
-    view's time (2-core AVX2 EPYC, fp32, seconds per view eager → compiled, medians of 3: 640×480
-    7.3 → 7.2, 1280×960 27 → 24). On ``make demo`` (12 views of 480×360, 2.1 Mpx) the compiled
-    variance cost 17.5 s of a cold first view (20.9 s against 3.4 s eager) and saved nothing after."""
+    view's time (2-core AVX2 EPYC, fp32, seconds per view eager → compiled, medians of the 3 calls
+    after the first: 640×480 7.3 → 7.3, 1280×960 27.4 → 24.9). On ``make demo`` (12 views of
+    480×360, 2.1 Mpx) the compiled variance cost 17.5 s of a cold first view (20.9 s against 3.4 s
+    eager) and saved nothing after."""
     feature_cache_mb: float = 512.0
     """Memory (MiB) the depth stage keeps the views' 2D features in, for the next references that
     take them as sources (``models.mvsnet.FeatureCache``; 0: recompute them for every reference).
     A view is the source of ~4 others, so its features were computed 5 times: on ``make demo``
     (12 views 480×360, 9.7 MiB each in fp32) the feature net took 6.8 s of the 48.5 s of depth
-    (2-core AVX2 EPYC). Same maps bit for bit."""
+    (2-core AVX2 EPYC), with the cache the network pass took 41.9 s. Same maps bit for bit."""
     keep_out_of_range: bool = False
     """Keep depths outside the view's [depth_min, depth_max] (default: they become 0 = invalid)."""
     ground_prior: bool = True

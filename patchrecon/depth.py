@@ -193,10 +193,10 @@ def predict(model: torch.nn.Module, inp: ViewInputs, device: torch.device, bf16:
         lo, hi = (torch.tensor([x], device=device) for x in inp.depth_range)
     else:  # padded like the images (view_inputs), to the same (Hp, Wp)
         lo, hi = (pad_to_multiple(torch.from_numpy(r)[None], 32)[0].to(device) for r in inp.pixel_range)
-    keys = inp.views if getattr(model, "feature_cache", None) is not None and inp.views else None
+    cached = getattr(model, "feature_cache", None) is not None and inp.views
     with autocast(device, bf16):
         out = model(inp.images.to(device), inp.K.to(device), inp.cam_from_world.to(device), lo, hi,
-                    view_keys=keys)
+                    **({"view_keys": inp.views} if cached else {}))
     h, w = inp.size
     depth = out["depth"][0, :h, :w].float().cpu().numpy()
     conf = stage_confidence(out, (h, w)) if confidence == "stages" else out["confidence"][0, :h, :w]
@@ -308,7 +308,8 @@ def _run(conf: DepthConfig, model_conf: ModelConfig, ws: Workspace, scene: Scene
     sizes = [depth_size(scene.views[i], conf.max_image_size) for i in todo]
     compiled = use_compiled_kernels(model_conf, conf, sizes)
     model = w.model.to(device).eval()
-    model.feature_cache = FeatureCache(conf.feature_cache_mb) if conf.feature_cache_mb > 0 else None
+    if hasattr(model, "feature_cache"):  # the backbones (models.mvsnet.MVSBase)
+        model.feature_cache = FeatureCache(conf.feature_cache_mb) if conf.feature_cache_mb > 0 else None
     job = DepthJob(ws, scene, conf, model, device, bf16, scene_range(scene), compiled)
     skipped, lost, reason, dropped = [], [], "", 0
     logger.info(f"depth for {len(todo)} of {len(scene)} views, N1 = {conf.num_views}, weights {w.source}, "
