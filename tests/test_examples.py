@@ -54,6 +54,7 @@ def test_known_cameras_example_keeps_the_given_poses(tmp_path):
         assert abs(v.center - gt[v.name].center).max() < 1e-3 * abs(gt[v.name].center).max()
 
 
+@pytest.mark.slow  # 13.7 s: two training steps in a subprocess
 def test_mvsnet_dataset_example_imports_and_trains(tmp_path):
     run_example("04_mvsnet_dataset_training.py", "--out", str(tmp_path), "--steps", "2")
     assert len(Scene.from_json(tmp_path / "workspace" / "scene.json").views) == 5

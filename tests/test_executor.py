@@ -237,6 +237,7 @@ def _kill_one_worker(temp: str, stop: threading.Event, killed: list[int]) -> Non
         time.sleep(0.02)
 
 
+@pytest.mark.slow  # 27 s with its teardown; Ray equal to local stays in the default suite
 @needs_ray
 def test_a_killed_worker_loses_only_its_view_and_a_rerun_finishes(scene_ws, ray_cluster, tmp_path):
     address, temp = ray_cluster

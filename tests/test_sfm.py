@@ -385,6 +385,7 @@ def _gt_poses(scene_dir: Path) -> dict:
     return poses_by_name(read_model(scene_dir / "gt_colmap"))
 
 
+@pytest.mark.slow  # 12.5 s; SfM on real photos stays in the default suite with dinoSR
 @pytest.mark.realdata
 def test_templeSR_registers_most_views(tmp_path):
     scene_dir = shared_scene("middlebury_templeSR")
