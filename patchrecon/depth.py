@@ -194,9 +194,12 @@ def predict(model: torch.nn.Module, inp: ViewInputs, device: torch.device, bf16:
     else:  # padded like the images (view_inputs), to the same (Hp, Wp)
         lo, hi = (pad_to_multiple(torch.from_numpy(r)[None], 32)[0].to(device) for r in inp.pixel_range)
     cached = getattr(model, "feature_cache", None) is not None and inp.views
+    # a view's image is loaded at its reference's size (the views of a scene may differ by a few
+    # pixels, and pad to the same shape): the size is part of its key
+    keys = tuple((j, inp.size) for j in inp.views)
     with autocast(device, bf16):
         out = model(inp.images.to(device), inp.K.to(device), inp.cam_from_world.to(device), lo, hi,
-                    **({"view_keys": inp.views} if cached else {}))
+                    **({"view_keys": keys} if cached else {}))
     h, w = inp.size
     depth = out["depth"][0, :h, :w].float().cpu().numpy()
     conf = stage_confidence(out, (h, w)) if confidence == "stages" else out["confidence"][0, :h, :w]

@@ -172,3 +172,10 @@ def test_the_feature_cache_gives_the_same_maps_and_computes_each_view_once(ws: P
     for k in range(3):
         small.put(k, next(iter(cache._held.values())))
     assert small.nbytes() <= small.budget and list(small._held) == [2]
+    # the views at another size that pads to the same shape (62×78 and 64×80 → 64×96): not the same
+    # features (SfM's undistorted views differ by a few pixels; each is loaded at its reference's size)
+    other = dp.view_inputs(Workspace(ws), scene, 0, _conf(max_image_size=78), dp.scene_range(scene))
+    assert other.size != inputs[0].size and other.images.shape == inputs[0].images.shape
+    again = dp.predict(model, other, torch.device("cpu"), False)
+    model.feature_cache = None
+    np.testing.assert_array_equal(again[0], dp.predict(model, other, torch.device("cpu"), False)[0])

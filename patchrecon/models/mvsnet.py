@@ -142,8 +142,9 @@ class MVSBase(nn.Module):
     def view_features(self, feature_net: nn.Module, images: torch.Tensor,
                       view_keys: tuple | None = None) -> list[list[torch.Tensor]]:
         """Run the 2D net view by view (bounded memory): [stage][view] → (B, C_k, h_k, w_k). With
-        ``view_keys`` (one hashable per view), a ``feature_cache`` and no autograd, a view's features
-        come from the cache when it holds them (same image size and precision)."""
+        ``view_keys`` (one hashable per view: it must name the image as it is before the padding,
+        e.g. view and size), a ``feature_cache`` and no autograd, a view's features come from the
+        cache when it holds them under that key, shape and precision."""
         cache = self.feature_cache if view_keys is not None and not torch.is_grad_enabled() else None
         per_view = []
         for v in range(images.shape[1]):
