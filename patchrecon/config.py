@@ -197,6 +197,10 @@ class LossConfig:
     for samples that carry them (``selfsup.pseudo_rounds`` > 0); 0 switches it off."""
     pseudo_beta: float = 0.01
     """Pseudo-label term: log-depth residual where smooth-L1 turns from quadratic to linear (0.01 ≈ 1 %)."""
+    pseudo_target: str = "depth"
+    """What the pseudo-label term supervises: 'depth' (the robust log-depth regression of each
+    stage's depth), 'volume' (cross-entropy of each stage's probability volume against the labels'
+    two-hot targets, ``losses/pseudo.py``) or 'both' (their sum)."""
 
 
 @dataclass

@@ -41,7 +41,8 @@ def _geo(v, d_ref, d_best):
 
 
 def test_registry_names_every_term():
-    assert set(LOSSES) == {"pixel", "patch", "ssim", "geometric", "smooth", "feature", "pseudo"}
+    assert set(LOSSES) == {"pixel", "patch", "ssim", "geometric", "smooth", "feature", "pseudo",
+                            "pseudo_volume"}
 
 
 def test_unfold_layout_and_mask_erosion():

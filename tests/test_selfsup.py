@@ -18,7 +18,7 @@ from patchrecon.config import LossConfig, PipelineConfig
 from patchrecon.data import MVSDataset, read_workspace
 from patchrecon.errors import PatchreconError
 from patchrecon.io.pfm import read_pfm
-from patchrecon.losses.pseudo import pseudo_loss
+from patchrecon.losses.pseudo import pseudo_loss, pseudo_volume_loss, two_hot
 from patchrecon.losses.total import UnsupervisedLoss
 from patchrecon.scene import Scene
 from patchrecon.workspace import Workspace
@@ -76,6 +76,77 @@ def test_unsupervised_loss_adds_the_pseudo_term_only_with_labels_and_weight() ->
     assert float(total) == pytest.approx(float(base) + float(terms["pseudo"]), rel=1e-5)
     off = UnsupervisedLoss(LossConfig(w_feature=0.0, w_geometric=0.0, stage_weights=(1.0,), w_pseudo=0.0))
     assert "pseudo" not in off(labelled, out)[1]
+
+
+def test_volume_target_is_the_labels_two_neighbours_and_its_minimum_puts_the_mass_there() -> None:
+    hyps = torch.tensor([[1.0, 2.0, 3.0, 4.0]]).repeat(3, 1)
+    t = two_hot(hyps, torch.tensor([2.25, 0.5, 9.0]))  # between 2 and 3; below and beyond the window
+    assert torch.allclose(t, torch.tensor([[0, 0.75, 0.25, 0], [1.0, 0, 0, 0], [0, 0, 0, 1.0]]))
+    # a stage at 1/2 of an 8×8 label grid, 4 hypotheses 1..4 everywhere; one label of 2.25 at (5, 6)
+    h = torch.arange(1.0, 5.0)[None, :, None, None].expand(1, 4, 4, 4)
+    label = torch.zeros(1, 8, 8)
+    label[0, 5, 6] = 2.25
+    weight = (label > 0).float()
+    logits = torch.zeros(1, 4, 4, 4, requires_grad=True)
+    opt = torch.optim.SGD([logits], lr=5.0)
+    first = None
+    for _ in range(200):
+        loss = pseudo_volume_loss(torch.softmax(logits, 1), h, label, weight)
+        first = float(loss.detach()) if first is None else first
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+    p = torch.softmax(logits, 1).detach()
+    assert first == pytest.approx(np.log(4), rel=1e-5)  # uniform P: cross-entropy log D
+    assert torch.allclose(p[0, :, 2, 3], torch.tensor([0, 0.75, 0.25, 0]), atol=0.02)  # nearest stage pixel
+    assert float(loss) == pytest.approx(-(0.75 * np.log(0.75) + 0.25 * np.log(0.25)), abs=0.01)
+    assert torch.allclose(p[0, :, 0, 0], torch.full((4,), 0.25))  # no label, no gradient
+    empty = pseudo_volume_loss(torch.softmax(logits, 1), h, label, torch.zeros_like(label))
+    assert float(empty.detach()) == 0.0 and empty.requires_grad
+
+
+def test_pseudo_target_picks_the_regression_the_volume_or_both() -> None:
+    from patchrecon.losses.sweep import plane_views
+
+    v = plane_views("slanted", 0.1, 0.0, width=64, height=48, focal=80.0).torch()
+    true = v["depth"][:, 0]
+    sample = {"images": v["images"], "K": v["K"], "cam_from_world": v["cam_from_world"],
+              "depth_min": torch.tensor([1.0]), "depth_max": torch.tensor([10.0]),
+              "pseudo_depth": true * 1.05, "pseudo_weight": torch.ones_like(true)}
+    hyps = torch.stack([true * f for f in (0.9, 1.0, 1.1, 1.2)], 1)
+    prob = torch.softmax(torch.zeros_like(hyps), 1)
+    out = {"stages": [{"depth": true, "prob": prob, "hyps": hyps}]}
+    terms = {}
+    for target in ("depth", "volume", "both"):
+        conf = LossConfig(w_feature=0.0, w_geometric=0.0, stage_weights=(1.0,), pseudo_target=target)
+        terms[target] = float(UnsupervisedLoss(conf)(sample, out)[1]["pseudo"])
+    assert terms["depth"] == pytest.approx(np.log(1.05) - 0.005, rel=1e-3)
+    assert terms["volume"] == pytest.approx(np.log(4), rel=1e-4)  # uniform over 4 hypotheses
+    assert terms["both"] == pytest.approx(terms["depth"] + terms["volume"], rel=1e-5)
+    with pytest.raises(ValueError, match="probability volumes"):
+        conf = LossConfig(w_feature=0.0, w_geometric=0.0, stage_weights=(1.0,), pseudo_target="volume")
+        UnsupervisedLoss(conf)(sample, {"stages": [{"depth": true}]})
+    with pytest.raises(ValueError, match="pseudo_target"):
+        UnsupervisedLoss(LossConfig(pseudo_target="mass"))
+
+
+def test_stages_carry_their_volumes_only_while_training() -> None:
+    from patchrecon.models.registry import build_model
+
+    model = build_model(tiny_conf().model)
+    B, V, H, W = 1, 3, 64, 64
+    images = torch.rand(B, V, 3, H, W)
+    K = torch.tensor([[80.0, 0, 32], [0, 80.0, 32], [0, 0, 1]]).expand(B, V, 3, 3).clone()
+    E = torch.eye(4).expand(B, V, 4, 4).clone()
+    E[:, 1:, 0, 3] = torch.tensor([0.1, -0.1])
+    args = (images, K, E, torch.tensor([2.0]), torch.tensor([6.0]))
+    out = model(*args)
+    for s in out["stages"]:
+        assert s["prob"].shape == s["hyps"].shape and s["prob"].shape[-2:] == s["depth"].shape[-2:]
+        assert torch.allclose(s["prob"].sum(1), torch.ones_like(s["depth"]), atol=1e-4)
+        assert bool((s["hyps"].diff(dim=1) > 0).all())
+    with torch.no_grad():
+        assert all("prob" not in s for s in model(*args)["stages"])
 
 
 # -- labels in the dataset ----------------------------------------------------------------------

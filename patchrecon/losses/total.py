@@ -28,7 +28,7 @@ from .feature import FeatureLoss, load_feature_net
 from .geometric import geometric_loss
 from .multiscale import merge, render_coarse
 from .photometric import Rendered, render, rendered_loss
-from .pseudo import pseudo_loss
+from .pseudo import pseudo_loss, pseudo_volume_loss
 from .smooth import smooth_loss
 from .ssim import ssim_loss
 
@@ -77,6 +77,9 @@ class UnsupervisedLoss(nn.Module):
             raise ValueError(f"loss.photometric must be 'patch' or 'pixel', not {conf.photometric!r}")
         if conf.smooth_norm not in ("range", "mean"):
             raise ValueError(f"loss.smooth_norm must be 'range' or 'mean', not {conf.smooth_norm!r}")
+        if conf.pseudo_target not in ("depth", "volume", "both"):
+            raise ValueError(f"loss.pseudo_target must be 'depth', 'volume' or 'both', "
+                             f"not {conf.pseudo_target!r}")
 
     def stage_weights(self, n: int) -> list[float]:
         """μ for n stages (coarse→fine): the last n of ``stage_weights``."""
@@ -98,7 +101,8 @@ class UnsupervisedLoss(nn.Module):
         for k, (stage, mu) in enumerate(zip(stages, weights, strict=True)):
             depth = stage["depth"]
             cur = stage_inputs(norm, sample["K"], sample["cam_from_world"], tuple(depth.shape[-2:]))
-            parts = self.stage_terms(sample, cur, prev, depth, best[k]["depth"] if best else None, feats)
+            parts = self.stage_terms(sample, cur, prev, depth, best[k]["depth"] if best else None, feats,
+                                     stage)
             loss_k = sum(self.weight(name) * v for name, v in parts.items())
             total = total + mu * loss_k
             for name, v in parts.items():
@@ -114,8 +118,10 @@ class UnsupervisedLoss(nn.Module):
                 "feature": c.w_feature, "pseudo": c.w_pseudo}[name]
 
     def stage_terms(self, sample: dict, cur: StageInputs, prev: StageInputs | None, depth: torch.Tensor,
-                    depth_best: torch.Tensor | None, feats) -> dict[str, torch.Tensor]:
-        """The unweighted terms of one stage whose weights are non-zero."""
+                    depth_best: torch.Tensor | None, feats, stage: dict | None = None
+                    ) -> dict[str, torch.Tensor]:
+        """The unweighted terms of one stage whose weights are non-zero (``stage``: the model's record
+        of it, whose probability volume the pseudo-labels' volume target needs)."""
         c, parts = self.conf, {}
         if c.w_photo > 0 or c.w_ssim > 0:
             r = self.render(cur, depth)
@@ -132,9 +138,21 @@ class UnsupervisedLoss(nn.Module):
             parts["feature"] = self.feature(feats, depth, sample["K"], sample["cam_from_world"],
                                             tuple(sample["images"].shape[-2:]))
         if c.w_pseudo > 0 and "pseudo_depth" in sample:
-            parts["pseudo"] = pseudo_loss(depth, sample["pseudo_depth"], sample["pseudo_weight"],
-                                          c.pseudo_beta)
+            parts["pseudo"] = self.pseudo(sample, depth, stage or {})
         return parts
+
+    def pseudo(self, sample: dict, depth: torch.Tensor, stage: dict) -> torch.Tensor:
+        """The pseudo-label term of one stage, as ``loss.pseudo_target`` asks."""
+        c, label, weight = self.conf, sample["pseudo_depth"], sample["pseudo_weight"]
+        term = depth.sum() * 0.0
+        if c.pseudo_target in ("depth", "both"):
+            term = term + pseudo_loss(depth, label, weight, c.pseudo_beta)
+        if c.pseudo_target in ("volume", "both"):
+            if "prob" not in stage:
+                raise ValueError("loss.pseudo_target='volume' needs the stages' probability volumes "
+                                 "(a model that returns them while training)")
+            term = term + pseudo_volume_loss(stage["prob"], stage["hyps"], label, weight)
+        return term
 
     def render(self, cur: StageInputs, depth: torch.Tensor) -> Rendered:
         return render(cur.images[:, 0], cur.images[:, 1:], depth, cur.K[:, 0], cur.K[:, 1:], cur.E[:, 0],

@@ -94,8 +94,7 @@ class CascadeMVSNet(MVSBase):
             out = self.stage(feats[k], Ks[:, 0], [Ks[:, v] for v in range(1, Ks.shape[1])], inp.src_from_ref,
                              hyps, self.regs[k], inverse if k == 0 else torch.zeros_like(inverse))
             prev = out["depth"]
-            stages.append({"depth": self.crop(out["depth"], inp.size, scale),
-                           "confidence": self.crop(out["confidence"], inp.size, scale), "scale": scale})
+            stages.append(self.stage_record(out, inp.size, scale))
         depth, confidence = prev, out["confidence"]
         if self.scales[-1] != 1.0:
             up = 1.0 / self.scales[-1]

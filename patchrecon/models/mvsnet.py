@@ -195,8 +195,19 @@ class MVSBase(nn.Module):
 
     @staticmethod
     def crop(x: torch.Tensor, size: tuple[int, int], scale: float) -> torch.Tensor:
-        """Crop a padded (B, h, w) map back to ceil(H·s) × ceil(W·s)."""
-        return x[:, : math.ceil(size[0] * scale), : math.ceil(size[1] * scale)]
+        """Crop a padded (…, h, w) map or volume back to ceil(H·s) × ceil(W·s)."""
+        return x[..., : math.ceil(size[0] * scale), : math.ceil(size[1] * scale)]
+
+    def stage_record(self, out: dict, size: tuple[int, int], scale: float) -> dict:
+        """One stage as the losses see it: depth / confidence (B, h, w) cropped, its scale, and while
+        gradients are on (training) its probability volume and hypotheses (B, D, h, w) for the
+        pseudo-labels' volume target (``losses.pseudo.pseudo_volume_loss``)."""
+        rec = {"depth": self.crop(out["depth"], size, scale),
+               "confidence": self.crop(out["confidence"], size, scale), "scale": scale}
+        if torch.is_grad_enabled():
+            rec["prob"] = self.crop(out["prob"], size, scale)
+            rec["hyps"] = self.crop(out["hyps"], size, scale)
+        return rec
 
 
 class MVSNet(MVSBase):
@@ -223,8 +234,7 @@ class MVSNet(MVSBase):
         hyps = spacing.sweep_planes(*inp.range_at((h, w)), self.num_depths, inverse).expand(-1, -1, h, w)
         out = self.stage(feats, Ks[:, 0], [Ks[:, v] for v in range(1, Ks.shape[1])], inp.src_from_ref, hyps,
                          self.reg, inverse)
-        stage = {"depth": self.crop(out["depth"], inp.size, 0.25),
-                 "confidence": self.crop(out["confidence"], inp.size, 0.25), "scale": 0.25}
+        stage = self.stage_record(out, inp.size, 0.25)
         full = [F.interpolate(out[k][:, None], scale_factor=4.0, mode="bilinear", align_corners=False)[:, 0]
                 for k in ("depth", "confidence")]
         return {"depth": self.crop(full[0], inp.size, 1.0), "confidence": self.crop(full[1], inp.size, 1.0),
