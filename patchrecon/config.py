@@ -200,7 +200,13 @@ class LossConfig:
     pseudo_target: str = "depth"
     """What the pseudo-label term supervises: 'depth' (the robust log-depth regression of each
     stage's depth), 'volume' (cross-entropy of each stage's probability volume against the labels'
-    two-hot targets, ``losses/pseudo.py``) or 'both' (their sum)."""
+    two-hot targets, ``losses/pseudo.py``) or 'both' (their sum). Measured (stop 32, the round of
+    ``selfsup.pseudo_rounds`` 1 on seed 931, 8 presets, 40 steps of 160×128 crops, fp32 AVX2), within
+    1 % / weak / F@2: photometric adaptation alone 0.6321 / 0.4734 / 0.5417; 'volume' 0.6241 / 0.4507
+    / 0.4996; 'volume' with ``w_pseudo`` 0.1 0.6244 / 0.4505 / 0.5017. Both lose on the weak preset,
+    where the validation keeps them (its check 42.6 → 45.0 / 46.0 % confirmed) while the depth falls
+    (0.738 → 0.676 / 0.683, F@2 0.683 → 0.378 / 0.393): the network's maps grow consistent and wrong
+    (raw within 1 % per view 0.13–0.24 → 0.08–0.19) and the refit takes 45 % of the pixels (15 %)."""
 
 
 @dataclass
