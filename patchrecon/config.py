@@ -372,6 +372,12 @@ class SelfSupConfig:
     """Agreeing sources (N2, fusion's ``fixed`` rule) that confirm a validation pixel."""
     val_patience: int = 2
     """Checks without gain before stopping."""
+    val_sfm_guard: bool = False
+    """A check counts as a gain only if the validation maps also meet the scene's SfM points no worse
+    than the start weights' (share of their observations within 1 % of the depth, at most
+    ``selfsup_validation.SFM_TOLERANCE`` lower). The points are triangulated from feature matches,
+    independently of the network, so an adaptation that makes the maps agree with each other but
+    not with the scene (pseudo-labels learned where they are loose) is not kept."""
 
 
 @dataclass

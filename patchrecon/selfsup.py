@@ -282,7 +282,8 @@ class _Adaptation:
 
                 self.best_state = read_checkpoint(self.ws.checkpoints / BEST)["model"]
         else:
-            self.stop = EarlyStop(self.val(self.t.model, self.t.device), self.conf.selfsup.val_patience)
+            score = self.val(self.t.model, self.t.device)
+            self.stop = EarlyStop(score, self.conf.selfsup.val_patience, sfm_before=self.val.last_sfm)
         self.extra["early_stop"] = self.stop.state()
 
     def validate(self, step: int) -> str:
@@ -290,9 +291,11 @@ class _Adaptation:
         from .models.registry import save_checkpoint
 
         score = self.val(self.t.model, self.t.device)
-        verdict = self.stop.update(step, score)
+        verdict = self.stop.update(step, score, self.val.last_sfm)
+        sfm = (f"; SfM points within 1 %: {self.val.last_sfm:.2%} (start {self.stop.sfm_before:.2%})"
+               if np.isfinite(self.stop.sfm_before) else "")
         logger.info(f"validation at step {step}: {score:.2%} of the pixels confirmed (start "
-                    f"{self.stop.before:.2%}, best {self.stop.best:.2%} at step {self.stop.best_step})")
+                    f"{self.stop.before:.2%}, best {self.stop.best:.2%} at step {self.stop.best_step}){sfm}")
         if verdict == "better":
             self.best_state = _copy_state(self.t.model)
             save_checkpoint(self.ws.checkpoints / BEST, self.t.model, self.conf.model, step)
@@ -313,8 +316,11 @@ class _Adaptation:
         if self.stop.best_step == 0:
             self.t.model.load_state_dict(self.start_state)
             checks = ", ".join(f"{v:.2%}" for _, v in self.stop.history[1:]) or "none"
+            sfm = ", ".join(f"{v:.2%}" for _, v in self.stop.sfm_history)
+            guard = (f" (SfM points within 1 %: {sfm}, start {self.stop.sfm_before:.2%}; a check gains only "
+                     f"if they do not fall)" if sfm else "")
             return 0, (f"validation: no check ({checks} of the pixels confirmed) beat the start weights' "
-                       f"{self.stop.before:.2%}")
+                       f"{self.stop.before:.2%}{guard}")
         if self.best_state is not None and self.stop.best_step < step:
             self.t.model.load_state_dict(self.best_state)
         return self.stop.best_step, ""

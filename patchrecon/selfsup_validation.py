@@ -17,7 +17,9 @@ on the other 3 (GT −0.004, −0.005, −0.001). Keeping the adaptation only wh
 +0.013 within 1 % over the 8 scenes (all kept: +0.012), with no scene below −0.002.
 
 ``EarlyStop`` turns the checks into decisions: keep going, stop (no gain in ``patience`` checks),
-or discard (the first check is no better than the start weights).
+or discard (the first check is no better than the start weights). With ``selfsup.val_sfm_guard`` a
+check is a gain only if the same maps also meet the scene's SfM points (``sfm_agreement``) no worse
+than the start weights' maps did, less ``SFM_TOLERANCE``.
 """
 
 from __future__ import annotations
@@ -38,6 +40,10 @@ VAL_SOURCES = 3
 """Sources per validation view (N2 ≤ this)."""
 MIN_GAIN = 0.002
 """A check must beat the best share so far by this much (0.2 % of the pixels) to count as a gain."""
+SFM_TOLERANCE = 0.002
+"""With the SfM guard: how far below the start weights' SfM agreement a check may fall and still gain."""
+SFM_WITHIN = 0.01
+"""An SfM observation agrees when the depth map is within this fraction of the point's depth."""
 
 
 class _Maps(MapStore):
@@ -83,6 +89,9 @@ class Validation:
                 logger.info(f"validation: skipping {e}")
         self.sources = {i: [s for s in ss if s in self.inputs] for i, ss in self.sources.items()
                         if i in self.inputs}
+        self.guard = sc.val_sfm_guard
+        self.last_sfm = float("nan")
+        self._points: dict | None = None
 
     def _completed(self, store: _Maps, maps: dict[int, np.ndarray]) -> _Maps:
         """The maps after the depth stage's last pass (planes, sky, refinement; ``selfsup.val_complete``),
@@ -111,7 +120,24 @@ class Validation:
         for i, sources in self.sources.items():
             d, _ = validated_depth(store, i, sources, self.fconf)
             kept, total = kept + int((d > 0).sum()), total + d.size
+        if self.guard:
+            self.last_sfm = self.sfm_agreement(store.maps)
         return kept / max(total, 1)
+
+    def sfm_agreement(self, maps: dict[int, np.ndarray]) -> float:
+        """Share of the SfM observations in the validation's views (references and sources, maps
+        (H, W) at the validation's size) whose depth the map meets within ``SFM_WITHIN``; nan without
+        SfM points."""
+        from .pseudo import sfm_labels
+
+        if self._points is None:
+            self._points = sfm_labels(self.ws, self.scene, {i: d.shape[:2] for i, d in maps.items()})
+        hits = total = 0
+        for i, p in self._points.items():
+            d = maps[i][p.uv[:, 1], p.uv[:, 0]]
+            hits += int(((d > 0) & (np.abs(d - p.depth) < SFM_WITHIN * p.depth)).sum())
+            total += len(d)
+        return hits / total if total else float("nan")
 
 
 @dataclass
@@ -125,14 +151,20 @@ class EarlyStop:
     bad: int = 0
     history: list[list[float]] = field(default_factory=list)
     """[step, score] of every check, the start weights' (step 0) first."""
+    sfm_before: float = float("nan")
+    """The start weights' SfM agreement (the guard; nan: no guard)."""
+    sfm_history: list[list[float]] = field(default_factory=list)
+    """[step, SfM agreement] of every guarded check."""
 
     def __post_init__(self) -> None:
         if not self.history:
             self.best, self.history = self.before, [[0, self.before]]
 
-    def update(self, step: int, score: float) -> str:
+    def update(self, step: int, score: float, sfm: float = float("nan")) -> str:
         """'better' (new best: keep these weights), 'go' (no gain yet), 'stop' (``patience`` checks
-        without gain) or 'discard' (the first check is no better than the start weights).
+        without gain) or 'discard' (the first check is no better than the start weights). With the
+        guard (``sfm_before`` and ``sfm`` set) a score gains only if ``sfm`` ≥ ``sfm_before`` −
+        ``SFM_TOLERANCE``.
 
         Example:
             >>> e = EarlyStop(0.30, patience=2)
@@ -140,10 +172,15 @@ class EarlyStop:
             ['better', 'better', 'go', 'stop']
             >>> e.best_step, EarlyStop(0.30).update(10, 0.30)
             (20, 'discard')
+            >>> EarlyStop(0.30, sfm_before=0.72).update(10, 0.35, sfm=0.71)  # consistent, not right
+            'discard'
         """
         first = len(self.history) == 1
         self.history.append([step, round(score, 5)])
-        if score >= self.best + MIN_GAIN:
+        guarded = np.isfinite(self.sfm_before) and np.isfinite(sfm)
+        if guarded:
+            self.sfm_history.append([step, round(sfm, 5)])
+        if score >= self.best + MIN_GAIN and not (guarded and sfm < self.sfm_before - SFM_TOLERANCE):
             self.best, self.best_step, self.bad = score, step, 0
             return "better"
         if first:

@@ -130,6 +130,57 @@ def test_early_stop_on_a_plateau_keeps_the_best_and_discards_a_first_check_witho
     assert again.history == [[0, 0.4]] and again.best == 0.4
 
 
+def test_the_sfm_guard_keeps_a_gain_only_where_the_sfm_points_do_not_fall() -> None:
+    e = EarlyStop(0.40, patience=2, sfm_before=0.72)
+    # a higher share whose SfM agreement fell by more than the tolerance is no gain; within it, it is
+    assert [e.update(10, 0.45, 0.70), e.update(20, 0.46, 0.7185), e.update(30, 0.50, 0.73)] == \
+        ["discard", "better", "better"]
+    assert e.sfm_history == [[10, 0.7], [20, 0.7185], [30, 0.73]] and e.best_step == 30
+    unguarded = EarlyStop(0.40)
+    assert unguarded.update(10, 0.45, 0.10) == "better" and unguarded.sfm_history == []
+    again = EarlyStop(**e.state())  # the resumed state keeps the guard
+    assert again.sfm_before == 0.72 and again.update(40, 0.60, 0.60) == "go"
+
+
+def test_the_validation_measures_its_maps_against_the_sfm_points(tmp_path) -> None:
+    from patchrecon.pseudo import SfmPoints
+
+    ws = Workspace(make_plane_scene(tmp_path / "ws", n_views=5, sources=True))
+    conf = PipelineConfig()
+    conf.selfsup.val_image_size, conf.selfsup.val_complete, conf.selfsup.val_sfm_guard = 0, False, True
+    scene = Scene.from_json(ws.scene_json)
+    val = Validation(conf, ws, scene)
+    rng = np.random.default_rng(1)
+    points = {}
+    for i, inp in val.inputs.items():  # 50 exact points per view, as a sparse model would give
+        h, w = inp.size
+        v = scene.views[i]
+        d = plane_depth(v.K, v.extrinsic, h, w)
+        uv = np.stack([rng.integers(0, w, 50), rng.integers(0, h, 50)], 1)
+        points[i] = SfmPoints(uv=uv, depth=d[uv[:, 1], uv[:, 0]], weight=np.ones(50))
+    val._points = points
+
+    class Scaled(torch.nn.Module):
+        def __init__(self, factor: float) -> None:
+            super().__init__()
+            self.factor = factor
+
+        def forward(self, images, K, E, lo, hi):
+            h, w = images.shape[-2:]
+            d = plane_depth(K[0, 0].double().numpy(), E[0, 0].double().numpy(), h, w) * self.factor
+            d = torch.from_numpy(d).float()[None]
+            return {"depth": d, "confidence": torch.ones_like(d)}
+
+    val(Scaled(1.0), torch.device("cpu"))
+    right = val.last_sfm
+    val(Scaled(1.02), torch.device("cpu"))  # 2 % too far everywhere
+    assert right > 0.95 and val.last_sfm < 0.05, (right, val.last_sfm)
+    conf.selfsup.val_sfm_guard = False
+    off = Validation(conf, ws, scene)
+    off(Scaled(1.0), torch.device("cpu"))
+    assert np.isnan(off.last_sfm)
+
+
 def _plateau(scores: list[float], seen: list | None = None):
     """A Validation.__call__ returning ``scores`` one by one (the start weights' first); the weights
     it saw go into ``seen``."""
