@@ -377,7 +377,17 @@ class SelfSupConfig:
     than the start weights' (share of their observations within 1 % of the depth, at most
     ``selfsup_validation.SFM_TOLERANCE`` lower). The points are triangulated from feature matches,
     independently of the network, so an adaptation that makes the maps agree with each other but
-    not with the scene (pseudo-labels learned where they are loose) is not kept."""
+    not with the scene (pseudo-labels learned where they are loose) is not kept. Selected on seed 931
+    (8 presets, 40 steps, fp32 AVX2; SfM agreement of all views' final maps against the GT change of
+    depth within 1 %): the same sign on all 9 adaptations looked at (sup on rich, lighting, specular,
+    noisy, facade_weak, hard: +0.0017, −0.0075, −0.0048, +0.0030, +0.018, +0.0097 against +0.0006,
+    −0.0098, −0.0060, +0.0022, +0.0142, +0.0053; the pseudo-label round on weak −0.0044, where its
+    F@2 fell 0.054 and its check rose, and hard +0.024; the volume target on weak −0.074). On the
+    report seed 991 it changed no decision of the photometric adaptation and one of the pseudo-label
+    round (hard: its check rose 5.33 → 6.99 %, its SfM agreement fell 20.26 → 19.99 %): the round
+    with the guard 0.6225 / 0.4582 / 0.5208 within 1 % / weak / F@2, the photometric one 0.6240 /
+    0.4657 / 0.5233, no adaptation 0.6206 / 0.4543 / 0.5196. Off until a seed it was not chosen on
+    shows a gain."""
 
 
 @dataclass
