@@ -151,6 +151,13 @@ class SfmPoints:
     weight: np.ndarray
     """(N,) in (0, 1]."""
 
+    def agreement(self, depth: np.ndarray, tolerance: float = 0.01) -> tuple[np.ndarray, np.ndarray]:
+        """A depth map (H, W) at this size against the observations → (within (N,) bool: the map's
+        depth within ``tolerance`` · z of the point's, valid (N,) bool: the map has a depth there)."""
+        d = depth[self.uv[:, 1], self.uv[:, 0]]
+        valid = d > 0
+        return valid & (np.abs(d - self.depth) < tolerance * self.depth), valid
+
 
 def sfm_labels(ws: Workspace, scene: Scene, sizes: dict[int, tuple[int, int]]) -> dict[int, SfmPoints]:
     """Every view's SfM track points projected at its label size (h, w); {} without ``sparse/``."""

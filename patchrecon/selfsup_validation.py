@@ -132,12 +132,9 @@ class Validation:
 
         if self._points is None:
             self._points = sfm_labels(self.ws, self.scene, {i: d.shape[:2] for i, d in maps.items()})
-        hits = total = 0
-        for i, p in self._points.items():
-            d = maps[i][p.uv[:, 1], p.uv[:, 0]]
-            hits += int(((d > 0) & (np.abs(d - p.depth) < SFM_WITHIN * p.depth)).sum())
-            total += len(d)
-        return hits / total if total else float("nan")
+        hits = [p.agreement(maps[i], SFM_WITHIN)[0] for i, p in self._points.items()]
+        total = sum(len(h) for h in hits)
+        return sum(int(h.sum()) for h in hits) / total if total else float("nan")
 
 
 @dataclass

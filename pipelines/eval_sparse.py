@@ -17,8 +17,6 @@ import json
 import sys
 from pathlib import Path
 
-import numpy as np
-
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
@@ -39,9 +37,8 @@ def sparse_agreement(ws_root: Path, tolerance: float = 0.01) -> dict:
     hits = valid = total = 0
     views = {}
     for i, p in points.items():
-        d = maps[i][p.uv[:, 1], p.uv[:, 0]]
-        ok = (d > 0) & (np.abs(d - p.depth) < tolerance * p.depth)
-        hits, valid, total = hits + int(ok.sum()), valid + int((d > 0).sum()), total + len(d)
+        ok, has = p.agreement(maps[i], tolerance)
+        hits, valid, total = hits + int(ok.sum()), valid + int(has.sum()), total + len(ok)
         views[scene.views[i].stem] = round(float(ok.mean()), 4)
     return {"within": hits / max(total, 1), "valid": valid / max(total, 1), "observations": total,
             "tolerance": tolerance, "views": views}

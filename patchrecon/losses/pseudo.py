@@ -70,7 +70,7 @@ def pseudo_loss(depth: torch.Tensor, label: torch.Tensor, weight: torch.Tensor,
 def label_pixels(label: torch.Tensor, weight: torch.Tensor, size: tuple[int, int]):
     """The labelled pixels of (B, H, W) maps and their nearest pixels on a (h, w) grid
     (align_corners=False) → (b, y, x) indices on that grid (N,) each, the labels (N,), the weights (N,)."""
-    B, H, W = label.shape
+    _, H, W = label.shape
     h, w = size
     b, i, j = torch.nonzero((weight > 0) & (label > 0), as_tuple=True)
     y = ((i.to(torch.float32) + 0.5) * (h / H)).long().clamp_(0, h - 1)
