@@ -40,6 +40,9 @@ EVAL_SEEDS = (901, 902)
 """Seeds of the held-out evaluation scenes of eval_default.py: never used for training. The
 fine-tuning rounds were selected on seed 931 and reported on seed 932 (pipelines/eval_depth.py);
 stop 23's, the shipped one, was selected on 931 and 932 and reported on 991."""
+HELD_OUT_SEEDS = EVAL_SEEDS + (931, 932, 991, 992, 993, 994, 995, 996)
+"""Every seed a held-out table of the model card used or keeps for later (eval_default.py's, then
+eval_depth.py's selection seeds 931/932 and report seeds 99x): ``--seeds`` refuses them."""
 FINETUNE = ["train.lr=0.00025", "loss.w_smooth=0.1", "loss.smooth_norm=mean", "selfsup.pseudo_complete=true"]
 """A pseudo-label round on top of trained weights (``--init W --teacher W --finetune``, 200 steps).
 First measured (not shipped; the shipped round is stop 23's, below): from the default checkpoint,
@@ -144,16 +147,18 @@ TRAIN_SET = [
 
 
 def synthetic_scenes(root: Path, views: int, width: int, height: int, textures: Path | None = None,
-                     presets: tuple[str, ...] = TRAIN_PRESETS) -> list[Path]:
+                     presets: tuple[str, ...] = TRAIN_PRESETS,
+                     seeds: tuple[int, ...] = TRAIN_SEEDS) -> list[Path]:
     """Generate (once) one scene per (preset, seed) into root/syn_<preset>_<seed>, then make it a
     workspace like a user's (root/ws_<preset>_<seed>: its GT cameras + sparse points → views), so
     training sees depth ranges from sparse points, not the generator's exact GT depth ranges.
-    With ``textures`` (a folder of photos) the photo-textured presets (PHOTO_PRESETS) are added."""
+    With ``textures`` (a folder of photos) the photo-textured presets (PHOTO_PRESETS) are added;
+    ``seeds``: the scenes of each preset (never a held-out evaluation seed)."""
     from patchrecon.synthetic import PHOTO_PRESETS
 
     presets = tuple(presets) + (tuple(PHOTO_PRESETS) if textures is not None else ())
     return [synthetic_workspace(root, preset, seed, views, width, height, textures)[1]
-            for preset in presets for seed in TRAIN_SEEDS]
+            for preset in presets for seed in seeds]
 
 
 def synthetic_workspace(root: Path, preset: str, seed: int, views: int, width: int, height: int,
@@ -475,6 +480,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--no-real", action="store_true", help="synthetic scenes only")
     p.add_argument("--presets", nargs="*", default=list(TRAIN_PRESETS), help="synthetic presets to train on "
                    "(none: the real scenes only)")
+    p.add_argument("--seeds", type=int, nargs="+", default=list(TRAIN_SEEDS), help="scene seeds of each "
+                   "synthetic preset (more seeds: more training scenes; held-out evaluation seeds refused)")
     p.add_argument("--real-repeat", type=int, default=1, help="list each real scene this many times "
                    "(its views are that many samples of an epoch: real photos weighted up)")
     p.add_argument("--export-only", action="store_true")
@@ -499,6 +506,9 @@ def main(argv: list[str] | None = None) -> int:
                    "start weights in the mean (WiSE-FT; one run is then enough)")
     args = p.parse_args(argv)
     setup_logging(False)
+    held_out = sorted(set(args.seeds) & set(HELD_OUT_SEEDS))
+    if held_out:
+        sys.exit(f"pretrain: seeds {held_out} are held-out evaluation seeds; train on others")
     command = " ".join([Path(sys.argv[0]).name, *(argv or sys.argv[1:])])
     if args.soup:
         try:
@@ -510,7 +520,8 @@ def main(argv: list[str] | None = None) -> int:
 
         t0 = time.time()
         root = args.data or args.out / "data"
-        data = synthetic_scenes(root, args.views, args.width, args.height, args.textures, tuple(args.presets))
+        data = synthetic_scenes(root, args.views, args.width, args.height, args.textures, tuple(args.presets),
+                                tuple(args.seeds))
         if not args.no_real:
             data += real_scenes(root, args.real_max_size) * max(args.real_repeat, 1)
         extra = (FINETUNE if args.finetune else []) + list(args.sets)

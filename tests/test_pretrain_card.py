@@ -118,3 +118,20 @@ def test_a_start_share_interpolates_the_fine_tune_towards_its_start(tmp_path: Pa
     torch.save({"step": 1, "model": {"w": torch.ones(2, 2), "n": torch.tensor(3)}}, base)  # start replaced
     with pytest.raises(PatchreconError, match="no longer the weights the runs started from"):
         pretrain.soup([tmp_path / "ft"], tmp_path / "bad", "x", start_share=0.25)
+
+
+def test_training_seeds_add_scenes_and_held_out_seeds_are_refused(tmp_path: Path, monkeypatch) -> None:
+    import pytest
+
+    made = []
+    def workspace(root, preset, seed, *_):
+        made.append((preset, seed))
+        return root, root / f"ws_{preset}_{seed}"
+
+    monkeypatch.setattr(pretrain, "synthetic_workspace", workspace)
+    out = pretrain.synthetic_scenes(tmp_path, 8, 64, 48, presets=("rich", "weak"), seeds=(11, 12, 13))
+    assert len(out) == 6 and made == [(p, s) for p in ("rich", "weak") for s in (11, 12, 13)]
+    for seed in (931, 991, 901):
+        with pytest.raises(SystemExit, match=f"seeds \\[{seed}\\] are held-out"):
+            pretrain.main(["--out", str(tmp_path / "r"), "--seeds", "11", str(seed)])
+    assert not (tmp_path / "r").exists()
