@@ -101,6 +101,11 @@ def cloud_metrics(ws: Path, scene: Path, conf) -> dict:
             "accuracy": c["accuracy"], "completeness": c["completeness"], "points": len(pts)}
 
 
+DONE = "eval_depth.done"
+"""Written into a scene's run once its depth stage has finished: a run stopped part-way (its network
+maps written, its planes pass not) is redone, not scored."""
+
+
 def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path, sets: list[str],
                 fuse: bool = False, adapt: int = 0) -> dict:
     """Depth maps of every scene with ``spec`` (in OUT/runs/<name>/<scene>) and their metrics; with
@@ -120,7 +125,7 @@ def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path
     res = {}
     for scene, ws in scenes:
         target = out / "runs" / name / ws.name
-        if not (target / "depth").is_dir() or not any((target / "depth").glob("*.depth.pfm")):
+        if not (target / DONE).exists():  # never run, or stopped part-way (maps of an unfinished stage)
             shutil.rmtree(target, ignore_errors=True)
             shutil.copytree(ws, target, ignore=shutil.ignore_patterns("depth", "pseudo", "checkpoints"))
             if any(s.startswith("views.") for s in sets):  # sources and depth ranges by these settings
@@ -130,6 +135,7 @@ def run_weights(name: str, spec: str, scenes: list[tuple[Path, Path]], out: Path
                 selfsup.main(conf, target)
             depth.main(conf.depth, conf.model, target, fusion=conf.fusion)
             logger.info(f"{name} {ws.name}: {'adaptation + ' if adapt else ''}depth {time.time() - t0:.1f} s")
+            (target / DONE).write_text(f"{time.time() - t0:.1f} s\n")
         res[ws.name] = {"preset": ws.name.split("_", 1)[1].rsplit("_", 1)[0],
                         **evaluate(target, scene, conf.fusion.conf_threshold)}
         if fuse:

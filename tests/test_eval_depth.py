@@ -55,3 +55,28 @@ def test_the_brief_table_keeps_only_the_means_over_all_scenes() -> None:
     assert brief == [full[-1]]
     cells = [c.strip() for c in brief[0].strip("|").split("|")]
     assert cells[1:4] == ["all", "2", "0.4000"] and cells[-1] == "0.5000"  # NaN F@2 left out of the mean
+
+
+def test_a_run_stopped_part_way_is_redone_not_scored(tmp_path: Path, monkeypatch) -> None:
+    from patchrecon import depth
+
+    ws = tmp_path / "ws_rich_931"
+    (ws / "images").mkdir(parents=True)
+    calls = []
+
+    def fake_depth(dconf, mconf, target, fusion=None):
+        calls.append(target.name)
+        (target / "depth").mkdir(exist_ok=True)
+        (target / "depth" / "000.depth.pfm").write_text("finished")
+
+    monkeypatch.setattr(depth, "main", fake_depth)
+    monkeypatch.setattr(eval_depth, "evaluate", lambda target, scene, thr: {
+        "within1": float((target / "depth" / "000.depth.pfm").read_text() == "finished")})
+    # a run killed inside the planes pass: the network's maps are there, the stage is not done
+    stopped = tmp_path / "out" / "runs" / "w" / ws.name / "depth"
+    stopped.mkdir(parents=True)
+    (stopped / "000.depth.pfm").write_text("network only")
+    res = eval_depth.run_weights("w", "default", [(tmp_path / "scene", ws)], tmp_path / "out", [])
+    assert calls == [ws.name] and res[ws.name]["within1"] == 1.0
+    res = eval_depth.run_weights("w", "default", [(tmp_path / "scene", ws)], tmp_path / "out", [])
+    assert calls == [ws.name] and res[ws.name]["within1"] == 1.0  # finished: scored again, not redone
