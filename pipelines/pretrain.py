@@ -120,7 +120,19 @@ held-out, no adaptation, within 1 % / weak / F@2 (8 presets): report seed 991 de
 / 0.5160; the soup of both seeds (0.5 default + 0.25 + 0.25) 0.6115 / 0.4245 / 0.5132 (+0.0012,
 5/8). Selection seed 931: default 0.6229 / 0.4408 / 0.5319, seed 0 0.6276 / 0.4520 / 0.5321, the
 two-seed soup 0.6261 / 0.4503 / 0.5294. The two training seeds differ by more than the round gains,
-so it is not shipped (real scenes not measured)."""
+so it is not shipped (real scenes not measured).
+
+Stop 34 — **shipped** (generation 3). The same round from the default of the time (generation 2) on
+8 scenes per synthetic preset (``--seeds 11 … 18``: 64 + 3 real scenes, 555 views; labelled in 23
+min) for 600 steps (41.6 min at one thread), then ``--soup --start-share 0.5``; nothing else tried.
+Held-out, no adaptation, 991–993 (24 scenes, fp32 AVX2), within 1 % / weak / F@2: generation 1
+0.6173 / 0.4446 / 0.5220, generation 2 0.6198 / 0.4449 / 0.5252, this 0.6254 / 0.4570 / 0.5306
+(+0.0082 ± 0.0023 over generation 1, 20/24; +0.0056 ± 0.0021 over generation 2), training seed 1
+0.6266 / 0.4596 / 0.5331 (noise 0.0012 / 0.0026 / 0.0026). Real scenes: templeSR 0.950 → 0.940 of
+the SfM observations within 1 %, Sceaux's lower third 0.523 → 0.520 (3.47M → 3.34M points). Scenes and
+steps changed together (an epoch stays about one pass): which of the two carries the gain was not
+separated. With 16 synthetic scenes the two training seeds had differed by more than a round gained;
+with 64 they differ by a fifth of it."""
 REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
 EXPORTED = ("model", "model_conf", "step", "config", "kind")
