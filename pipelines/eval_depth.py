@@ -31,7 +31,7 @@ REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 sys.path.insert(0, str(REPO / "pipelines"))
 
-from pretrain import TRAIN_PRESETS, TRAIN_SEEDS, synthetic_workspace  # noqa: E402
+from pretrain import TRAIN_PRESETS, TRAINED_SEEDS, synthetic_workspace  # noqa: E402
 
 from patchrecon.log import logger, setup_logging  # noqa: E402
 
@@ -213,9 +213,9 @@ def main(argv: list[str] | None = None) -> int:
                    "per preset (the paired differences are over the scenes either way)")
     args = p.parse_args(argv)
     setup_logging(False)
-    clash = set(args.seeds) & set(TRAIN_SEEDS)
+    clash = set(args.seeds) & set(TRAINED_SEEDS)
     if clash:
-        p.error(f"seeds {sorted(clash)} are training seeds (pretrain.TRAIN_SEEDS): not held out")
+        p.error(f"seeds {sorted(clash)} are training seeds (pretrain.TRAINED_SEEDS): not held out")
     scenes = [synthetic_workspace(args.out / "scenes", preset, seed, args.views, args.width, args.height,
                                   args.textures)
               for preset in args.presets for seed in args.seeds]

@@ -40,6 +40,9 @@ EVAL_SEEDS = (901, 902)
 """Seeds of the held-out evaluation scenes of eval_default.py: never used for training. The
 fine-tuning rounds were selected on seed 931 and reported on seed 932 (pipelines/eval_depth.py);
 stop 23's, the shipped one, was selected on 931 and 932 and reported on 991."""
+TRAINED_SEEDS = tuple(range(11, 19))
+"""Every synthetic seed a shipped generation trained on (generations 1–2: TRAIN_SEEDS; generation 3:
+``--seeds 11 … 18``): eval_depth.py refuses them as held-out scenes."""
 HELD_OUT_SEEDS = EVAL_SEEDS + (931, 932, 991, 992, 993, 994, 995, 996)
 """Every seed a held-out table of the model card used or keeps for later (eval_default.py's, then
 eval_depth.py's selection seeds 931/932 and report seeds 99x): ``--seeds`` refuses them."""
@@ -122,7 +125,7 @@ held-out, no adaptation, within 1 % / weak / F@2 (8 presets): report seed 991 de
 two-seed soup 0.6261 / 0.4503 / 0.5294. The two training seeds differ by more than the round gains,
 so it is not shipped (real scenes not measured).
 
-Stop 34 — **shipped** (generation 3). The same round from the default of the time (generation 2) on
+Stop 33 — **shipped** (generation 3). The same round from the default of the time (generation 2) on
 8 scenes per synthetic preset (``--seeds 11 … 18``: 64 + 3 real scenes, 555 views; labelled in 23
 min) for 600 steps (41.6 min at one thread), then ``--soup --start-share 0.5``; nothing else tried.
 Held-out, no adaptation, 991–993 (24 scenes, fp32 AVX2), within 1 % / weak / F@2: generation 1

@@ -80,3 +80,10 @@ def test_a_run_stopped_part_way_is_redone_not_scored(tmp_path: Path, monkeypatch
     assert calls == [ws.name] and res[ws.name]["within1"] == 1.0
     res = eval_depth.run_weights("w", "default", [(tmp_path / "scene", ws)], tmp_path / "out", [])
     assert calls == [ws.name] and res[ws.name]["within1"] == 1.0  # finished: scored again, not redone
+
+
+def test_a_seed_the_shipped_checkpoint_trained_on_is_refused(tmp_path: Path) -> None:
+    for seed in (11, 15, 18):  # generation 3 trained on 11 … 18, the earlier ones on 11 and 12
+        with pytest.raises(SystemExit):
+            eval_depth.main(["--out", str(tmp_path), "--weights", "w=default", "--seeds", "931", str(seed)])
+    assert not (tmp_path / "scenes").exists()
