@@ -8,6 +8,7 @@ default), ``'none'`` (random init) or a checkpoint path.
 from __future__ import annotations
 
 import contextlib
+import hashlib
 from dataclasses import dataclass, replace
 from pathlib import Path
 
@@ -70,6 +71,18 @@ class Weights:
     source: str
     """The checkpoint path, or 'random init'."""
     note: str = ""
+    digest: str = ""
+    """The checkpoint file's content (``file_digest``; empty for random init): which weights, where
+    ``source`` only says where (the shipped ``default.pt`` is one path for every generation)."""
+
+
+def file_digest(path: Path) -> str:
+    """The first 16 hex digits of the sha256 of a file's bytes."""
+    h = hashlib.sha256()
+    with open(path, "rb") as f:
+        for chunk in iter(lambda: f.read(1 << 20), b""):
+            h.update(chunk)
+    return h.hexdigest()[:16]
 
 
 def load_weights(spec: str, model_conf: ModelConfig, ws_checkpoints: Path | None = None) -> Weights:
@@ -101,4 +114,4 @@ def load_weights(spec: str, model_conf: ModelConfig, ws_checkpoints: Path | None
                               f"'{model_conf.backbone}' (set model.backbone or pick other weights)")
     conf = replace(saved, **{f: getattr(model_conf, f) for f in RUNTIME_FIELDS})
     model, _ = load_checkpoint(Path(spec), conf)
-    return Weights(model, conf, spec)
+    return Weights(model, conf, spec, digest=file_digest(Path(spec)))

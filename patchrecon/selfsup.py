@@ -53,7 +53,7 @@ from .data import MVSDataset, read_workspace
 from .errors import PatchreconError
 from .executor import SOLO, Executor, Group, open_executor
 from .log import logger
-from .runtime import load_weights
+from .runtime import Weights, load_weights
 from .selfsup_sizing import Plan, adaptation_rounds, check_every
 from .selfsup_sizing import apply as apply_plan
 from .train import (
@@ -87,7 +87,7 @@ def eval_items(n: int, k: int) -> list[int]:
     return [int(round(x)) for x in np.linspace(0, n - 1, k)]
 
 
-def _trainer(conf: PipelineConfig, ws: Workspace) -> tuple[Trainer, str]:
+def _trainer(conf: PipelineConfig, ws: Workspace) -> tuple[Trainer, Weights]:
     """The starting network (conf.model takes the checkpoint's architecture) in a constant-rate trainer."""
     from .runtime import setup_device
 
@@ -101,7 +101,7 @@ def _trainer(conf: PipelineConfig, ws: Workspace) -> tuple[Trainer, str]:
     elif conf.selfsup.objective != "config":
         raise PatchreconError("selfsup.objective must be 'checkpoint' or 'config', "
                               f"got '{conf.selfsup.objective}'")
-    return make_trainer(conf, w.model, conf.selfsup.lr), w.source
+    return make_trainer(conf, w.model, conf.selfsup.lr), w
 
 
 def checkpoint_objective(loss: LossConfig, source: str) -> LossConfig:
@@ -124,14 +124,14 @@ def checkpoint_objective(loss: LossConfig, source: str) -> LossConfig:
     return from_dict(LossConfig, merged)
 
 
-def _partial(path: Path, source: str) -> dict | None:
-    """An unfinished adaptation of the same start weights, or None."""
+def _partial(path: Path, source: str, digest: str) -> dict | None:
+    """An unfinished adaptation of the same start weights (path and content), or None."""
     from .models.registry import read_checkpoint
 
     if not path.exists():
         return None
     ckpt = read_checkpoint(path)
-    if ckpt.get("start_weights") != source:
+    if ckpt.get("start_weights") != source or ckpt.get("start_digest", "") != digest:
         logger.info(f"{path} started from other weights: starting over")
         return None
     return ckpt
@@ -243,14 +243,15 @@ class _Adaptation:
         self.conf, self.ws, self.partial, self.group = conf, ws, partial, group
         self.rounds = adaptation_rounds(sc.steps, sc.pseudo_rounds, sc.pseudo_teacher)  # (checked first)
         self.scene = read_workspace(ws.root)
-        self.t, self.source = _trainer(conf, ws)
+        self.t, start = _trainer(conf, ws)
+        self.source, self.digest = start.source, start.digest
         self.start_state = _copy_state(self.t.model)
         if group.size > 1:
             self.t.step = bind(_group_step, self.t, group)
         self.args = (tc.num_sources, sc.height, sc.width, sc.max_image_size, tc.seed)
         self.evalset = MVSDataset([self.scene], *self.args, random=False)
         self.items = eval_items(len(self.evalset), sc.eval_views)
-        ckpt = _partial(partial, self.source)
+        ckpt = _partial(partial, self.source, self.digest)
         self.start, spent = 0, 0.0
         if ckpt is not None:
             restore_state(ckpt, self.t)
@@ -262,7 +263,7 @@ class _Adaptation:
         ws.logs.mkdir(parents=True, exist_ok=True)
         name = "selfsup_log.csv" if group.rank == 0 else f"selfsup_log.rank{group.rank}.csv"
         self.log = CsvLog(ws.logs / name, keep_below=self.start if ckpt is not None else None)
-        self.extra = {"start_weights": self.source, "loss_before": self.before}
+        self.extra = {"start_weights": self.source, "start_digest": self.digest, "loss_before": self.before}
         self.stop, self.verdict, self.best_state = None, "", None
         if sc.validate and group.size == 1:
             self._start_validation(ckpt)
@@ -335,7 +336,8 @@ class _Adaptation:
             return None, {}
         from .pseudo import label_settings, make_labels
 
-        key = {"round": r, "start_weights": self.source, "step": start, "settings": label_settings(self.conf)}
+        key = {"round": r, "start_weights": self.source, "start_digest": self.digest, "step": start,
+               "settings": label_settings(self.conf)}
         files, summary = make_labels(self.conf, self.ws, self.t.model, self.t.device, key)
         return {(0, i): p for i, p in files.items()}, {"round": r, **summary}
 

@@ -241,7 +241,8 @@ def label_scenes(conf: PipelineConfig, data: list[Path], teacher: str) -> dict:
     model = w.model.to(device).eval()
     lconf = dataclasses.replace(conf, selfsup=dataclasses.replace(conf.selfsup,
                                                                   max_image_size=conf.train.max_image_size))
-    key = {"round": 1, "start_weights": w.source, "step": 0, "settings": label_settings(lconf)}
+    key = {"round": 1, "start_weights": w.source, "start_digest": w.digest, "step": 0,
+           "settings": label_settings(lconf)}
     out = {}
     for ws in data:
         _, summary = make_labels(lconf, Workspace(ws), model, device, key)

@@ -281,12 +281,12 @@ def _adapt_conf(steps: int, start: Path, lr: float = 1e-2) -> PipelineConfig:
     return conf
 
 
-def _start(path: Path) -> Path:
+def _start(path: Path, seed: int = 0) -> Path:
     """A random tiny network saved as the adaptation's start checkpoint."""
     from patchrecon.models.registry import build_model, save_checkpoint
 
     model_conf = tiny_conf().model
-    torch.manual_seed(0)
+    torch.manual_seed(seed)
     return save_checkpoint(path, build_model(model_conf), model_conf, 0)
 
 
@@ -368,6 +368,32 @@ def test_an_interrupted_self_training_continues_with_the_next_round(tmp_path: Pa
         assert [int(r["step"]) for r in csv.DictReader(f)] == [0, 1, 2, 3]
     s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
     assert [r["round"] for r in s["pseudo_rounds"]] == [2]
+
+
+def test_other_weights_at_the_same_path_relabel_and_start_the_adaptation_over(tmp_path: Path) -> None:
+    from patchrecon.runtime import file_digest
+
+    ws = make_plane_scene(tmp_path / "ws", n_views=3, sources=True)
+    start = _start(tmp_path / "start.pt")
+    conf = _adapt_conf(2, start)
+    conf.selfsup.pseudo_rounds, conf.selfsup.eval_views = 1, 1
+    selfsup.main(conf, ws)
+    first = json.loads((ws / "pseudo" / "labels.json").read_text())
+    files = sorted((ws / "pseudo").rglob("*.npz"))
+    before = [f.stat().st_mtime_ns for f in files]
+    # as if killed after its last step, then the start file replaced in place (a new shipped default.pt)
+    (ws / "checkpoints" / "adapted.pt").rename(ws / "checkpoints" / "adapting.pt")
+    _start(start, seed=1)
+    conf = _adapt_conf(2, start)
+    conf.selfsup.pseudo_rounds, conf.selfsup.eval_views = 1, 1
+    selfsup.main(conf, ws)
+    second = json.loads((ws / "pseudo" / "labels.json").read_text())
+    assert second["start_weights"] == first["start_weights"] == str(start)
+    assert first["start_digest"] != second["start_digest"] == file_digest(start)
+    assert files == sorted((ws / "pseudo").rglob("*.npz"))
+    assert all(f.stat().st_mtime_ns > b for f, b in zip(files, before, strict=True))  # relabelled
+    done = torch.load(ws / "checkpoints" / "adapted.pt", weights_only=True)
+    assert done["start_digest"] == file_digest(start) and done["step"] == 2
 
 
 def test_an_adapted_teacher_labels_after_a_photometric_round_and_each_round_is_checked(
