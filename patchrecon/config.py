@@ -315,6 +315,10 @@ class SelfSupConfig:
     while 80 photometric steps with the same checks gave −0.0007 / 0 / −0.0018; seed 991 −0.0005 /
     −0.0016 / −0.0005 (kept on 2 presets), training seed 1 ±0 (kept on none): no gain on the report
     seed, so 'start' stays."""
+    wise_share: float = 0.0
+    """At the end of each round, before its check, the weights become this share of the start weights
+    plus the rest of the round's (WiSE-FT, Wortsman et al. 2022, as the shipped checkpoint's rounds
+    are: ``pretrain.py --start-share``); 0 keeps the round's weights as trained."""
     pseudo_min_views: int = 3
     """N2 of the fusion test that confirms a pixel as a pseudo-label (0: fusion's per-pixel rule,
     ``fusion.rule``); the other thresholds are ``fusion``'s but for ``pseudo_max_depth_error``.

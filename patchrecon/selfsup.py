@@ -369,9 +369,21 @@ class _Adaptation:
                                     sc.checkpoint_every)
             if step < end:  # the time budget
                 break
+            if step == stop and sc.wise_share != 0:
+                self.wise(sc.wise_share)
             if every > 0:
                 self.validate(step)
         return step, terms
+
+    def wise(self, share: float) -> None:
+        """The model's floating-point weights ← ``share`` × the start's + (1 − ``share``) × its own."""
+        if not 0.0 < share <= 1.0:
+            raise PatchreconError(f"selfsup.wise_share must lie in [0, 1], got {share}")
+        with torch.no_grad():
+            for k, v in self.t.model.state_dict().items():
+                if v.is_floating_point():
+                    v.lerp_(self.start_state[k].to(v.dtype), share)
+        logger.info(f"weights moved {share:.0%} of the way back to the start (selfsup.wise_share)")
 
 
 def _copy_state(model: torch.nn.Module) -> dict:

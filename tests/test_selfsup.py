@@ -396,6 +396,25 @@ def test_other_weights_at_the_same_path_relabel_and_start_the_adaptation_over(tm
     assert done["start_digest"] == file_digest(start) and done["step"] == 2
 
 
+def test_wise_share_moves_the_adapted_weights_that_share_back_to_the_start(tmp_path: Path) -> None:
+    start = _start(tmp_path / "start.pt")
+    out = {}
+    for share in (0.0, 0.25):
+        ws = make_plane_scene(tmp_path / f"ws{share}", n_views=3, sources=True)
+        conf = _adapt_conf(3, start)
+        conf.selfsup.wise_share = share
+        out[share] = torch.load(selfsup.main(conf, ws), weights_only=True)["model"]
+    begin = torch.load(start, weights_only=True)["model"]
+    moved = [k for k, v in begin.items() if v.is_floating_point() and not torch.equal(out[0.0][k], v)]
+    assert len(moved) > 10 and _weights_changed(tmp_path / "ws0.0/checkpoints/adapted.pt", start) > 1e-3
+    for k in moved:  # the same 3 steps (one seed), then a quarter of the way back
+        torch.testing.assert_close(out[0.25][k], 0.25 * begin[k] + 0.75 * out[0.0][k], rtol=1e-5, atol=1e-6)
+    conf = _adapt_conf(1, start)
+    conf.selfsup.wise_share = 1.5
+    with pytest.raises(PatchreconError, match="wise_share"):
+        selfsup.main(conf, make_plane_scene(tmp_path / "bad", n_views=3, sources=True))
+
+
 def test_an_adapted_teacher_labels_after_a_photometric_round_and_each_round_is_checked(
         tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from patchrecon.selfsup_validation import Validation
