@@ -318,7 +318,12 @@ class SelfSupConfig:
     wise_share: float = 0.0
     """At the end of each round, before its check, the weights become this share of the start weights
     plus the rest of the round's (WiSE-FT, Wortsman et al. 2022, as the shipped checkpoint's rounds
-    are: ``pretrain.py --start-share``); 0 keeps the round's weights as trained."""
+    are: ``pretrain.py --start-share``); 0 keeps the round's weights as trained. Measured (stop 34,
+    generation 3, selection seed 931, 8 presets, 40 steps of 160×128 crops, validated, fp32 AVX2):
+    one pseudo-label round with 0.5 against the photometric adaptation, within 1 % / weak / F@2
+    0.6355 / 0.4758 / 0.5374 against 0.6357 / 0.4782 / 0.5392 (−0.0001 ± 0.0033, 3/8; facade_weak
+    +0.013, hard −0.020): no gain on the seed it would be chosen on, so off and not run on the
+    report seed."""
     pseudo_min_views: int = 3
     """N2 of the fusion test that confirms a pixel as a pseudo-label (0: fusion's per-pixel rule,
     ``fusion.rule``); the other thresholds are ``fusion``'s but for ``pseudo_max_depth_error``.
