@@ -135,7 +135,21 @@ Held-out, no adaptation, 991–993 (24 scenes, fp32 AVX2), within 1 % / weak / F
 the SfM observations within 1 %, Sceaux's lower third 0.523 → 0.520 (3.47M → 3.34M points). Scenes and
 steps changed together (an epoch stays about one pass): which of the two carries the gain was not
 separated. With 16 synthetic scenes the two training seeds had differed by more than a round gained;
-with 64 they differ by a fifth of it."""
+with 64 they differ by a fifth of it.
+
+Stop 34, the same round again from generation 3 (teacher and start) on twice its scenes (``--seeds
+11 … 26``: 128 synthetic + 3 real, 1067 views; labelled in 61 min beside an evaluation) for 1150
+steps (38.5 min at two threads), then ``--soup --start-share 0.5``; chosen before any measurement,
+nothing else tried. Held-out 991–993 (24 scenes, no adaptation, fp32 AVX2), within 1 % / weak / F@2:
+0.6256 / 0.4527 / 0.5349 against generation 3's 0.6254 / 0.4570 / 0.5306: +0.0002 ± 0.0015 (16/24),
+−0.0043 ± 0.0042 on the weak pixels (3/9; facade_weak 0.563 → 0.552) and +0.0043 ± 0.0024 F@2
+(16/24), where generation 3's two training seeds differ by 0.0012 / 0.0026 / 0.0026; against its
+training seed 1 −0.0010 / −0.0069 / +0.0017. Real scenes: templeSR 0.9402 → 0.9433 of the SfM
+observations within 1 %, dinoSR 0.982 → 0.951 (generation 3's seed 1: 0.951), Sceaux's lower
+third 0.5200 → 0.5199 (3.34M → 3.57M points). Twice the
+scenes buy F@2 alone and cost the weakly textured pixels the project is for: not shipped. The
+labels and the step of generation 3 came from a round on 4× the scenes of generation 2; a fifth
+third round on twice the scenes does not repeat that step."""
 REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
 EXPORTED = ("model", "model_conf", "step", "config", "kind")

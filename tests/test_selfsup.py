@@ -349,18 +349,21 @@ def test_train_does_not_import_selfsup() -> None:
     assert not [n for n in names if "selfsup" in n or "pseudo" in n], names
 
 
+def _adapt_in_rounds(ws: Path, start: Path, steps: int, rounds: int) -> None:
+    """``selfsupervise`` from ``start`` with ``rounds`` pseudo-label rounds over ``steps`` steps."""
+    conf = _adapt_conf(steps, start)
+    conf.selfsup.pseudo_rounds, conf.selfsup.eval_views = rounds, 1
+    selfsup.main(conf, ws)
+
+
 def test_an_interrupted_self_training_continues_with_the_next_round(tmp_path: Path) -> None:
     ws = make_plane_scene(tmp_path / "ws", n_views=3, sources=True)
     start = _start(tmp_path / "start.pt")
-    conf = _adapt_conf(2, start)
-    conf.selfsup.pseudo_rounds, conf.selfsup.eval_views = 1, 1
-    selfsup.main(conf, ws)
+    _adapt_in_rounds(ws, start, 2, 1)
     assert json.loads((ws / "pseudo" / "labels.json").read_text())["round"] == 1
     # as if killed at the end of round 1 of 2: the finished file becomes the progress file
     (ws / "checkpoints" / "adapted.pt").rename(ws / "checkpoints" / "adapting.pt")
-    conf = _adapt_conf(4, start)
-    conf.selfsup.pseudo_rounds, conf.selfsup.eval_views = 2, 1
-    selfsup.main(conf, ws)
+    _adapt_in_rounds(ws, start, 4, 2)
     meta = json.loads((ws / "pseudo" / "labels.json").read_text())
     assert (meta["round"], meta["step"]) == (2, 2)  # round 2 labelled by the resumed network
     assert torch.load(ws / "checkpoints" / "adapted.pt", weights_only=True)["step"] == 4
@@ -375,18 +378,14 @@ def test_other_weights_at_the_same_path_relabel_and_start_the_adaptation_over(tm
 
     ws = make_plane_scene(tmp_path / "ws", n_views=3, sources=True)
     start = _start(tmp_path / "start.pt")
-    conf = _adapt_conf(2, start)
-    conf.selfsup.pseudo_rounds, conf.selfsup.eval_views = 1, 1
-    selfsup.main(conf, ws)
+    _adapt_in_rounds(ws, start, 2, 1)
     first = json.loads((ws / "pseudo" / "labels.json").read_text())
     files = sorted((ws / "pseudo").rglob("*.npz"))
     before = [f.stat().st_mtime_ns for f in files]
     # as if killed after its last step, then the start file replaced in place (a new shipped default.pt)
     (ws / "checkpoints" / "adapted.pt").rename(ws / "checkpoints" / "adapting.pt")
     _start(start, seed=1)
-    conf = _adapt_conf(2, start)
-    conf.selfsup.pseudo_rounds, conf.selfsup.eval_views = 1, 1
-    selfsup.main(conf, ws)
+    _adapt_in_rounds(ws, start, 2, 1)
     second = json.loads((ws / "pseudo" / "labels.json").read_text())
     assert second["start_weights"] == first["start_weights"] == str(start)
     assert first["start_digest"] != second["start_digest"] == file_digest(start)
