@@ -244,6 +244,14 @@ def label_settings(conf: PipelineConfig) -> list:
     return out
 
 
+def label_key(r: int, source: str, digest: str, step: int, conf: PipelineConfig) -> dict:
+    """What a labelling pass is made of (``make_labels``' ``key``): round ``r``, the start network
+    (``source`` path and ``digest`` of its file: ``default.pt`` is one path for every generation),
+    the training ``step`` of the labelling network and ``label_settings``."""
+    return {"round": r, "start_weights": source, "start_digest": digest, "step": step,
+            "settings": label_settings(conf)}
+
+
 def make_labels(conf: PipelineConfig, ws: Workspace, model: torch.nn.Module, device: torch.device,
                 key: dict) -> tuple[dict[int, Path], dict]:
     """One labelling pass with ``model`` (module docstring) → (view index → label file, summary).

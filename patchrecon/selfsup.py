@@ -242,6 +242,8 @@ class _Adaptation:
         sc, tc = conf.selfsup, conf.train
         self.conf, self.ws, self.partial, self.group = conf, ws, partial, group
         self.rounds = adaptation_rounds(sc.steps, sc.pseudo_rounds, sc.pseudo_teacher)  # (checked first)
+        if not 0.0 <= sc.wise_share <= 1.0:  # (checked before any step)
+            raise PatchreconError(f"selfsup.wise_share must lie in [0, 1], got {sc.wise_share}")
         self.scene = read_workspace(ws.root)
         self.t, start = _trainer(conf, ws)
         self.source, self.digest = start.source, start.digest
@@ -334,10 +336,9 @@ class _Adaptation:
         """Round ``r``'s pseudo-labels as the dataset wants them (None for a photometric round)."""
         if not labelled:
             return None, {}
-        from .pseudo import label_settings, make_labels
+        from .pseudo import label_key, make_labels
 
-        key = {"round": r, "start_weights": self.source, "start_digest": self.digest, "step": start,
-               "settings": label_settings(self.conf)}
+        key = label_key(r, self.source, self.digest, start, self.conf)
         files, summary = make_labels(self.conf, self.ws, self.t.model, self.t.device, key)
         return {(0, i): p for i, p in files.items()}, {"round": r, **summary}
 
@@ -377,8 +378,6 @@ class _Adaptation:
 
     def wise(self, share: float) -> None:
         """The model's floating-point weights ← ``share`` × the start's + (1 − ``share``) × its own."""
-        if not 0.0 < share <= 1.0:
-            raise PatchreconError(f"selfsup.wise_share must lie in [0, 1], got {share}")
         with torch.no_grad():
             for k, v in self.t.model.state_dict().items():
                 if v.is_floating_point():

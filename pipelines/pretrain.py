@@ -146,10 +146,9 @@ nothing else tried. Held-out 991–993 (24 scenes, no adaptation, fp32 AVX2), wi
 (16/24), where generation 3's two training seeds differ by 0.0012 / 0.0026 / 0.0026; against its
 training seed 1 −0.0010 / −0.0069 / +0.0017. Real scenes: templeSR 0.9402 → 0.9433 of the SfM
 observations within 1 %, dinoSR 0.982 → 0.951 (generation 3's seed 1: 0.951), Sceaux's lower
-third 0.5200 → 0.5199 (3.34M → 3.57M points). Twice the
-scenes buy F@2 alone and cost the weakly textured pixels the project is for: not shipped. The
-labels and the step of generation 3 came from a round on 4× the scenes of generation 2; a fifth
-third round on twice the scenes does not repeat that step."""
+third 0.5200 → 0.5199 (3.34M → 3.57M points). Twice the scenes buy F@2 alone and cost the weakly
+textured pixels the project is for: not shipped. Generation 3's step came from a round on 4× the
+scenes of generation 2; this third round, on twice generation 3's scenes, does not repeat it."""
 REAL = ("middlebury_templeSR", "middlebury_dinoSR", "strecha_fountain_p11")
 DEFAULT_OUT = REPO / "patchrecon" / "weights" / "default.pt"
 EXPORTED = ("model", "model_conf", "step", "config", "kind")
@@ -246,7 +245,7 @@ def label_scenes(conf: PipelineConfig, data: list[Path], teacher: str) -> dict:
     Returns the per-scene label summaries."""
     import dataclasses
 
-    from patchrecon.pseudo import label_settings, make_labels
+    from patchrecon.pseudo import label_key, make_labels
     from patchrecon.runtime import load_weights, setup_device
     from patchrecon.workspace import Workspace
 
@@ -255,8 +254,7 @@ def label_scenes(conf: PipelineConfig, data: list[Path], teacher: str) -> dict:
     model = w.model.to(device).eval()
     lconf = dataclasses.replace(conf, selfsup=dataclasses.replace(conf.selfsup,
                                                                   max_image_size=conf.train.max_image_size))
-    key = {"round": 1, "start_weights": w.source, "start_digest": w.digest, "step": 0,
-           "settings": label_settings(lconf)}
+    key = label_key(1, w.source, w.digest, 0, lconf)
     out = {}
     for ws in data:
         _, summary = make_labels(lconf, Workspace(ws), model, device, key)
