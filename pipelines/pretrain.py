@@ -602,4 +602,7 @@ def machine(device: str) -> str:
 
 
 if __name__ == "__main__":
+    from patchrecon.launch import ensure_allocator
+
+    ensure_allocator()  # transparent huge pages for the tensors (patchrecon.launch): one re-exec
     sys.exit(main())

@@ -1,0 +1,92 @@
+"""The process's memory allocator, set before Python starts: the ``patchrecon`` command's entry point.
+
+A depth pass or a training step allocates and frees tensors of tens to hundreds of MB, layer after
+layer (cost volumes, 3D activations, oneDNN's scratch buffers). glibc serves every block above
+32 MiB with a fresh ``mmap`` and returns it on ``free``, so each new block costs one page fault per
+4 KiB page that the kernel zeroes. Measured on templeSR's depth stage (13 views, 2-core AMD EPYC,
+fp32): 13.8M minor page faults, 44 s of system time of the stage's 80 s. With transparent huge pages
+asked for (glibc's tunable ``glibc.malloc.hugetlb=1``: ``madvise(MADV_HUGEPAGE)`` on what malloc maps,
+the kernel's default THP mode 'madvise' honours it) a fault maps 2 MiB: 0.63M faults, 14 s of system
+time, the network's part of the stage 33.6 → 9.8 s, peak RSS unchanged (2.19 → 2.14 GB). Turning
+``mmap`` off instead (``M_MMAP_MAX`` 0) was as fast but doubled Sceaux's peak (6.2 → 11.3 GB):
+freed blocks fragment the heap.
+
+glibc reads its tunables when a process starts, so ``ensure_allocator`` re-executes the process
+once (same PID, same arguments) with the tunable added to ``GLIBC_TUNABLES``; the processes it
+starts (Ray workers, subprocesses) inherit it. Nothing changes where it cannot help: not glibc,
+transparent huge pages not in 'madvise' mode ('always' maps them without being asked, 'never'
+refuses them), the tunable already set, or ``PATCHRECON_MALLOC=system`` (the environment as it is).
+This module imports only the standard library: it runs before torch is loaded.
+"""
+
+from __future__ import annotations
+
+import os
+import sys
+
+TUNABLE = "glibc.malloc.hugetlb=1"
+"""The glibc tunable (2.35+; older glibc ignores it): transparent huge pages for malloc's memory."""
+THP_MODE = "/sys/kernel/mm/transparent_hugepage/enabled"
+OFF = "PATCHRECON_MALLOC"
+"""Environment variable: ``system`` leaves the allocator as the environment sets it."""
+
+
+def tuned_environment(env: dict[str, str], thp_mode: str | None, libc: str) -> dict[str, str] | None:
+    """``env`` with ``TUNABLE`` added to ``GLIBC_TUNABLES``, or None when nothing is to change.
+
+    ``thp_mode``: the text of ``THP_MODE`` (None when absent); ``libc``: ``os.confstr`` of
+    ``CS_GNU_LIBC_VERSION`` ('' when not glibc).
+
+    Example:
+        >>> tuned_environment({"GLIBC_TUNABLES": "glibc.malloc.arena_max=2"}, "always [madvise] never",
+        ...                   "glibc 2.36")["GLIBC_TUNABLES"]
+        'glibc.malloc.arena_max=2:glibc.malloc.hugetlb=1'
+        >>> tuned_environment({}, "always madvise [never]", "glibc 2.36") is None
+        True
+    """
+    if env.get(OFF) == "system" or not libc.startswith("glibc"):
+        return None
+    if thp_mode is None or "[madvise]" not in thp_mode:  # 'always': huge pages already; 'never': none
+        return None
+    current = env.get("GLIBC_TUNABLES", "")
+    if "glibc.malloc.hugetlb" in current:
+        return None
+    return {**env, "GLIBC_TUNABLES": f"{current}:{TUNABLE}" if current else TUNABLE}
+
+
+def _thp_mode() -> str | None:
+    try:
+        with open(THP_MODE) as f:
+            return f.read()
+    except OSError:
+        return None
+
+
+def _libc() -> str:
+    try:
+        return os.confstr("CS_GNU_LIBC_VERSION") or ""
+    except (AttributeError, ValueError, OSError):
+        return ""
+
+
+def ensure_allocator() -> None:
+    """Re-execute this process with the tuned allocator when it would change something (see the
+    module docstring); returns only when the process goes on as it is (also if exec fails)."""
+    env = tuned_environment(dict(os.environ), _thp_mode(), _libc())
+    argv = getattr(sys, "orig_argv", None)
+    if env is None or not argv:
+        return
+    sys.stdout.flush()
+    sys.stderr.flush()
+    try:
+        os.execve(sys.executable, [sys.executable, *argv[1:]], env)
+    except OSError:
+        return
+
+
+def main() -> int:
+    """The ``patchrecon`` command: the allocator, then ``patchrecon.cli.main``."""
+    ensure_allocator()
+    from .cli import main as cli_main
+
+    return cli_main()
