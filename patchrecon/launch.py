@@ -3,13 +3,13 @@
 A depth pass or a training step allocates and frees tensors of tens to hundreds of MB, layer after
 layer (cost volumes, 3D activations, oneDNN's scratch buffers). glibc serves every block above
 32 MiB with a fresh ``mmap`` and returns it on ``free``, so each new block costs one page fault per
-4 KiB page that the kernel zeroes. Measured on templeSR's depth stage (13 views, 2-core AMD EPYC,
-fp32): 13.8M minor page faults, 44 s of system time of the stage's 80 s. With transparent huge pages
-asked for (glibc's tunable ``glibc.malloc.hugetlb=1``: ``madvise(MADV_HUGEPAGE)`` on what malloc maps,
-the kernel's default THP mode 'madvise' honours it) a fault maps 2 MiB: 0.63M faults, 14 s of system
-time, the network's part of the stage 33.6 → 9.8 s, peak RSS unchanged (2.19 → 2.14 GB). Turning
-``mmap`` off instead (``M_MMAP_MAX`` 0) was as fast but doubled Sceaux's peak (6.2 → 11.3 GB):
-freed blocks fragment the heap.
+4 KiB page that the kernel zeroes. With transparent huge pages asked for (glibc's tunable
+``glibc.malloc.hugetlb=1``: ``madvise(MADV_HUGEPAGE)`` on what malloc maps, honoured in THP mode
+'madvise', this machine's) a fault maps 2 MiB. ``pipelines/bench_allocator.py`` on templeSR's depth
+stage (13 views, network + planes pass; 2-core AMD EPYC, fp32; medians of 3 alternated runs):
+14.0M → 0.53M minor faults, 39.3 → 15.3 s of system time, wall 72.6 → 55.2 s, peak RSS 2135 →
+2112 MB; the same maps. Turning ``mmap`` off instead (``M_MMAP_MAX`` 0, one run) was as fast but
+doubled Sceaux's peak (6.2 → 11.3 GB): freed blocks fragment the heap.
 
 glibc reads its tunables when a process starts, so ``ensure_allocator`` re-executes the process
 once (same PID, same arguments) with the tunable added to ``GLIBC_TUNABLES``; the processes it
