@@ -45,11 +45,15 @@ $(STAMP): pyproject.toml
 demo: setup
 	$(VENV)/bin/patchrecon demo $(DEMO_OUT)
 
+# pytest runs the stages in its own process: the allocator the `patchrecon` command sets itself
+# (patchrecon/launch.py: transparent huge pages for malloc, where the kernel gives them on request)
+TUNED  := GLIBC_TUNABLES=$${GLIBC_TUNABLES:+$$GLIBC_TUNABLES:}glibc.malloc.hugetlb=1
+
 test: setup
-	$(VENV)/bin/pytest -q -m "not slow"
+	$(TUNED) $(VENV)/bin/pytest -q -m "not slow"
 
 test-all: setup
-	$(VENV)/bin/pytest -q
+	$(TUNED) $(VENV)/bin/pytest -q
 
 # the readers fuzzed with more examples than `make test` runs (25 a reader): 8 readers x 1300 = 10400
 FUZZ_EXAMPLES ?= 1300
