@@ -74,7 +74,7 @@ def ensure_allocator() -> None:
     module docstring); returns only when the process goes on as it is (also if exec fails)."""
     env = tuned_environment(dict(os.environ), _thp_mode(), _libc())
     argv = getattr(sys, "orig_argv", None)
-    if env is None or not argv:
+    if env is None or not argv or sys.argv[:1] in ([""], ["-"]):  # interactive, or a script on stdin
         return
     sys.stdout.flush()
     sys.stderr.flush()

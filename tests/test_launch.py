@@ -66,3 +66,14 @@ def test_the_process_reexecutes_once_and_its_large_blocks_fault_far_less():
     # 20 blocks of 48 MiB: 4 KiB pages fault ~12k times a block, 2 MiB pages ~24 times
     assert plain > 20 * 10_000, plain
     assert tuned < plain / 5, (tuned, plain)
+
+
+@pytest.mark.skipif(not _tunable_applies(), reason="needs glibc and transparent huge pages in 'madvise' mode")
+def test_a_script_read_from_stdin_is_not_reexecuted():
+    # a re-exec would find stdin already read (and print nothing): the process goes on untuned instead
+    env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", launch.OFF)}
+    code = ("from patchrecon import launch; import os; launch.ensure_allocator(); "
+            "print(os.environ.get('GLIBC_TUNABLES'))")
+    out = subprocess.run([sys.executable, "-"], input=code, env=env, capture_output=True, text=True,
+                         timeout=60, check=True).stdout.split()
+    assert out == ["None"]
