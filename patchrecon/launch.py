@@ -69,6 +69,12 @@ def _libc() -> str:
         return ""
 
 
+def applies() -> bool:
+    """Whether the tuned allocator would change this machine's processes (glibc, THP 'madvise'),
+    whatever this process's environment already holds."""
+    return tuned_environment({}, _thp_mode(), _libc()) is not None
+
+
 def ensure_allocator() -> None:
     """Re-execute this process with the tuned allocator when it would change something (see the
     module docstring); returns only when the process goes on as it is (also if exec fails)."""

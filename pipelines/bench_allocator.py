@@ -58,7 +58,7 @@ def main(argv: list[str] | None = None) -> int:
                     "--overwrite)")
     a = ap.parse_args(argv)
     args = a.command or ["depth", str(a.workspace), "--overwrite"]
-    if launch.tuned_environment({}, launch._thp_mode(), launch._libc()) is None:
+    if not launch.applies():
         print("# the tuned allocator changes nothing on this machine (not glibc, or THP not 'madvise')")
     print(f"# patchrecon {' '.join(args)}; load average {os.getloadavg()[0]:.1f}")
     runs: dict[str, list[dict]] = {"system": [], "tuned": []}

@@ -30,10 +30,6 @@ def test_the_tunable_is_added_once_and_only_where_it_can_help():
     assert launch.tuned_environment(env, MADVISE, "") is None  # musl, macOS
 
 
-def _tunable_applies() -> bool:
-    return launch.tuned_environment({}, launch._thp_mode(), launch._libc()) is not None
-
-
 CHILD = """
 import os, resource, sys
 from patchrecon import launch
@@ -57,7 +53,7 @@ def _child(extra_env: dict[str, str], blocks: int = 20) -> tuple[list[str], int]
     return tunables, int(next(line for line in out if line.startswith("FAULTS")).split()[1])
 
 
-@pytest.mark.skipif(not _tunable_applies(), reason="needs glibc and transparent huge pages in 'madvise' mode")
+@pytest.mark.skipif(not launch.applies(), reason="needs glibc and transparent huge pages in 'madvise' mode")
 def test_the_process_reexecutes_once_and_its_large_blocks_fault_far_less():
     tunables, tuned = _child({})
     assert tunables == [f"TUNABLES {launch.TUNABLE}"]  # printed once: one exec, then no loop
@@ -68,7 +64,7 @@ def test_the_process_reexecutes_once_and_its_large_blocks_fault_far_less():
     assert tuned < plain / 5, (tuned, plain)
 
 
-@pytest.mark.skipif(not _tunable_applies(), reason="needs glibc and transparent huge pages in 'madvise' mode")
+@pytest.mark.skipif(not launch.applies(), reason="needs glibc and transparent huge pages in 'madvise' mode")
 def test_a_script_read_from_stdin_is_not_reexecuted():
     # a re-exec would find stdin already read (and print nothing): the process goes on untuned instead
     env = {k: v for k, v in os.environ.items() if k not in ("GLIBC_TUNABLES", launch.OFF)}
