@@ -308,27 +308,36 @@ def turned_rays(store, i: int, j: int, rays: np.ndarray | None = None) -> tuple[
     return np.asarray(R, np.float32) @ rays.reshape(-1, 3).T, np.asarray(t, np.float32)
 
 
-def warp_source(store, i: int, j: int, depth: np.ndarray | None,
-                turned: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
-    """Source ``j``'s grey photo sampled at view ``i``'s pixels seen at ``depth`` (H, W) of view i,
-    or at infinity (None: the rotation only) → (values (H, W) float32, inside (H, W) bool).
-    ``turned``: ``turned_rays(store, i, j)`` when the caller has them (several depths, one pair)."""
+def seen_at(turned: tuple[np.ndarray, np.ndarray], depth: np.ndarray | None, K: np.ndarray,
+            size: tuple[int, int]) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Where a source (intrinsics ``K``, image ``size`` (h, w)) sees the reference's pixels whose
+    ``turned`` rays (``turned_rays``: (3, N), centre (3,)) reach ``depth`` (N,), or at infinity
+    (None) → (u (N,), v (N,) float32, -1 where not seen; inside (N,) bool)."""
     from .fusion.geometry import inside_image, project
 
-    h, w = store.depth(i).shape
-    hj, wj = store.depth(j).shape
-    rays, centre = turned if turned is not None else turned_rays(store, i, j)
+    rays, centre = turned
     if depth is None:
         Q = rays
     else:
         Q = rays * depth.reshape(1, -1).astype(np.float32)
         for k in range(3):
             Q[k] += centre[k]
-    u, v, _ = project(Q, store.scene.views[j].scaled_K(wj, hj))
-    inside = inside_image(u, v, hj, wj)
+    u, v, _ = project(Q, K)
+    inside = inside_image(u, v, *size)
     if depth is not None:
         inside &= depth.ravel() > 0
-    u, v = np.where(inside, u, -1), np.where(inside, v, -1)
+    return np.where(inside, u, -1), np.where(inside, v, -1), inside
+
+
+def warp_source(store, i: int, j: int, depth: np.ndarray | None,
+                turned: tuple[np.ndarray, np.ndarray] | None = None) -> tuple[np.ndarray, np.ndarray]:
+    """Source ``j``'s grey photo sampled at view ``i``'s pixels seen at ``depth`` (H, W) of view i,
+    or at infinity (None: the rotation only) → (values (H, W) float32, inside (H, W) bool).
+    ``turned``: ``turned_rays(store, i, j)`` when the caller has them (several depths, one pair)."""
+    h, w = store.depth(i).shape
+    hj, wj = store.depth(j).shape
+    turned = turned if turned is not None else turned_rays(store, i, j)
+    u, v, inside = seen_at(turned, depth, store.scene.views[j].scaled_K(wj, hj), (hj, wj))
     values = cv2.remap(store.grey(j), u.reshape(h, w), v.reshape(h, w), cv2.INTER_LINEAR)
     return values, inside.reshape(h, w)
 

@@ -67,3 +67,35 @@ def test_photometric_confidence_falls_with_the_depth_error():
         medians.append(np.median(photometric[inner]))
     # measured: 1.000, 0.974, 0.570
     assert medians[0] > 0.99 and medians[0] > medians[1] > medians[2] and medians[2] < 0.7
+
+
+def test_the_cost_on_the_refined_pixels_is_the_whole_maps_cost_there():
+    """The Scorer samples the source only on the refined pixels' patches; at those pixels its cost
+    is what the whole map gives (1 − NCC of the warped source, mean of the sources)."""
+    import cv2
+
+    from patchrecon.planes import warp_source
+    from patchrecon.refine import Scorer
+
+    store, truth = _pair(at_infinity=False, baseline=1.5, period=2.5)
+    h, w = truth.shape
+    todo = np.zeros((h, w), bool)
+    todo[5:30, 3:25] = True  # a block at the border: the reflected patch pixels are in the support
+    todo[40:, 50:] = True
+    conf = RefineConfig(window=7)
+    scorer = Scorer(store, 0, [1], todo, conf)
+    assert todo.sum() == len(scorer.todo) < len(scorer.support) < h * w
+    depth = truth * np.float32(1.004)
+
+    def box(x):
+        return cv2.boxFilter(x, -1, (7, 7), borderType=cv2.BORDER_REFLECT)
+
+    ref = store.grey(0)
+    src, inside = warp_source(store, 0, 1, depth)
+    mean, ref_mean = box(src), box(ref)
+    ncc = (box(ref * src) - ref_mean * mean) / np.sqrt(np.maximum(
+        (box(ref * ref) - ref_mean ** 2) * (box(src * src) - mean ** 2), 1e-6))
+    whole = np.where(inside, 1 - ncc, 2.0)[todo]
+    part = scorer.cost(scorer.at_support(depth))
+    assert part.shape == whole.shape and (whole < 2).mean() > 0.5
+    assert np.abs(part - whole).max() < 1e-4
