@@ -133,6 +133,19 @@ def grown(labels: np.ndarray, radius: int = SUPPORT_RADIUS) -> np.ndarray:
     return out
 
 
+def blank_bands(labels: np.ndarray, blank: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of the ``blank`` regions (bool per label) and of their bands (``grown``):
+    where ``region_planes`` and ``fill_planes`` read the support of a blank region.
+
+    Example:
+        >>> labels = np.zeros((1, 12), np.int32); labels[0, :5] = 1; labels[0, 7:] = 2
+        >>> blank_bands(labels, np.array([False, False, True])).astype(int).tolist()
+        [[0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1]]
+    """
+    ids = np.flatnonzero(blank)
+    return np.isin(grown(labels), ids[ids > 0])
+
+
 def edge_reach(labels: np.ndarray, reach: int) -> np.ndarray:
     """(H, W) bool: the pixels outside every region (the edge bands) and those at most ``reach`` px
     inside one (every pixel when ``reach`` < 0).
@@ -495,10 +508,12 @@ def fill_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: Pla
     if not conf.enabled:
         return ViewFill(depth.copy(), np.zeros(depth.shape, bool), np.zeros(depth.shape, np.int32),
                         np.zeros(depth.shape, np.float32), np.zeros(1, bool), {})
-    support, _ = validated_depth(store, i, sources, fusion)
     rgb = store.colors(i).reshape(*depth.shape, 3)
     labels = dim_regions_removed(regions(rgb, conf), rgb.max(axis=2), conf.min_brightness)
     blank, reach = region_masks(labels, conf, store.grey(i))
+    # blank_only: the support is read on the blank regions and their bands alone, so only they are tested
+    tested = blank_bands(labels, blank) if blank_only else None
+    support, _ = validated_depth(store, i, sources, fusion, pixels=tested)
     planes = region_planes(support, labels, conf, np.random.default_rng(i), blank, reach, blank_only)
     out, filled = depth.copy(), np.zeros(depth.shape, bool)
     fill_planes(out, filled, planes, labels, support, blank, reach, conf, _bounds(view))

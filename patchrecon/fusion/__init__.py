@@ -60,13 +60,14 @@ def fuse_view(store: MapStore, i: int, sources: list[int], conf: FusionConfig) -
     return part.cloud, kept
 
 
-def validated_depth(store: MapStore, i: int, sources: list[int],
-                    conf: FusionConfig) -> tuple[np.ndarray, np.ndarray]:
+def validated_depth(store: MapStore, i: int, sources: list[int], conf: FusionConfig,
+                    pixels: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """Fusion's verdict on view ``i`` as maps: (fused depth (H, W) float32, 0 where not kept;
     supporting views (H, W) int32, the reference included, 0 where not kept). No merging: every
-    pixel that passes the rule is in it (pseudo-labels for self-training)."""
+    pixel that passes the rule is in it (pseudo-labels for self-training). ``pixels`` (H, W) bool:
+    only these are tested, the others read 0 (``view_part``)."""
     view, depth = store.scene.views[i], store.depth(i)
-    part = view_part(store, i, sources, conf, attributes=False)
+    part = view_part(store, i, sources, conf, attributes=False, pixels=pixels)
     cloud, kept = part.cloud, np.zeros(part.size, bool)
     kept[part.pixels] = True
     out_d = np.zeros(depth.size, np.float32)

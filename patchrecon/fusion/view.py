@@ -53,13 +53,17 @@ class ViewPart:
 
 
 def view_part(store: MapStore, i: int, sources: list[int], conf: FusionConfig,
-              attributes: bool = True) -> ViewPart:
+              attributes: bool = True, pixels: np.ndarray | None = None) -> ViewPart:
     """Every point of reference ``i`` that passes the rule against ``sources`` (no pixel skipped);
     marks only when ``conf.merge``. ``attributes`` False: the points' depths and view counts alone
-    (colours 0, normals the reversed rays, no marks; ``validated_depth``), for a third less time."""
+    (colours 0, normals the reversed rays, no marks; ``validated_depth``), for a third less time.
+    ``pixels`` (H, W) bool: only these reference pixels are tested (a pixel's verdict depends on
+    its own round trips alone, so theirs are the same as in the whole view's)."""
     view, depth = store.scene.views[i], store.depth(i)
     K = view_K(view, depth)
     candidates = (depth > 0) & (store.confidence(i, depth.shape) > conf.conf_threshold)
+    if pixels is not None:
+        candidates &= pixels
     candidates = candidates.reshape(-1) & store.has_signal(i, conf.min_signal)
     src = [_source(store, s, view) for s in sources]
     idx_all = np.flatnonzero(candidates)
