@@ -133,16 +133,16 @@ def grown(labels: np.ndarray, radius: int = SUPPORT_RADIUS) -> np.ndarray:
     return out
 
 
-def blank_bands(labels: np.ndarray, blank: np.ndarray) -> np.ndarray:
-    """(H, W) bool: the pixels of the ``blank`` regions (bool per label) and of their bands (``grown``):
-    where ``region_planes`` and ``fill_planes`` read the support of a blank region.
+def region_bands(labels: np.ndarray, which: np.ndarray) -> np.ndarray:
+    """(H, W) bool: the pixels of the regions ``which`` (bool per label) and of their bands (``grown``):
+    where ``region_planes`` and ``fill_planes`` read the support of those regions.
 
     Example:
         >>> labels = np.zeros((1, 12), np.int32); labels[0, :5] = 1; labels[0, 7:] = 2
-        >>> blank_bands(labels, np.array([False, False, True])).astype(int).tolist()
+        >>> region_bands(labels, np.array([False, False, True])).astype(int).tolist()
         [[0, 0, 0, 0, 0, 0, 1, 1, 1, 1, 1, 1]]
     """
-    ids = np.flatnonzero(blank)
+    ids = np.flatnonzero(which)
     return np.isin(grown(labels), ids[ids > 0])
 
 
@@ -511,8 +511,8 @@ def fill_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: Pla
     rgb = store.colors(i).reshape(*depth.shape, 3)
     labels = dim_regions_removed(regions(rgb, conf), rgb.max(axis=2), conf.min_brightness)
     blank, reach = region_masks(labels, conf, store.grey(i))
-    # blank_only: the support is read on the blank regions and their bands alone, so only they are tested
-    tested = blank_bands(labels, blank) if blank_only else None
+    # the support is read only on the regions (blank_only: the blank ones) and their bands: those are tested
+    tested = region_bands(labels, blank if blank_only else np.ones(len(blank), bool))
     support, _ = validated_depth(store, i, sources, fusion, pixels=tested)
     planes = region_planes(support, labels, conf, np.random.default_rng(i), blank, reach, blank_only)
     out, filled = depth.copy(), np.zeros(depth.shape, bool)

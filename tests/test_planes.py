@@ -353,10 +353,11 @@ def test_the_refit_rests_the_blank_planes_on_the_finished_edge_bands(blank_scene
     assert np.median(err) < 0.002 and (err < 0.005).mean() > 0.8, (np.median(err), (err < 0.005).mean())
 
 
-def test_the_refits_step_tests_only_the_blank_bands_and_fills_as_the_whole_view_does(blank_scene,
-                                                                                         monkeypatch):
-    """The refit's step 1 (``blank_only``) asks fusion only about the blank regions and their bands,
-    the only support it reads: its fills are those of the support tested on every pixel."""
+@pytest.mark.parametrize("blank_only", [False, True])
+def test_step1_tests_only_the_regions_bands_and_fills_as_the_whole_view_does(blank_scene, monkeypatch,
+                                                                              blank_only):
+    """Step 1 asks fusion only about the regions (the refit's, ``blank_only``: the blank ones) and
+    their bands, the only support it reads: its fills are those of the support tested on every pixel."""
     from patchrecon.fusion import plan_views
     from patchrecon.fusion.store import MapStore
 
@@ -365,15 +366,16 @@ def test_the_refits_step_tests_only_the_blank_bands_and_fills_as_the_whole_view_
     conf, fusion = PlanesConfig(), FusionConfig()
     store = MapStore(planes.NetworkMaps(ws.root), scene, capacity=fusion.num_sources + 2)
     plan, _ = plan_views(scene, store, fusion)
-    parts = {i: planes.fill_view(store, i, s, fusion, conf, blank_only=True) for i, s in plan.items()}
-    tested = {i: planes.blank_bands(f.labels, f.blank) for i, f in parts.items()}
-    monkeypatch.setattr(planes, "blank_bands", lambda labels, blank: np.ones(labels.shape, bool))
+    parts = {i: planes.fill_view(store, i, s, fusion, conf, blank_only) for i, s in plan.items()}
+    tested = {i: planes.region_bands(f.labels, f.blank if blank_only else np.ones(len(f.blank), bool))
+              for i, f in parts.items()}
+    monkeypatch.setattr(planes, "region_bands", lambda labels, which: np.ones(labels.shape, bool))
     for i, s in plan.items():
-        whole, part = planes.fill_view(store, i, s, fusion, conf, blank_only=True), parts[i]
+        whole, part = planes.fill_view(store, i, s, fusion, conf, blank_only), parts[i]
         assert np.array_equal(whole.depth, part.depth) and np.array_equal(whole.filled, part.filled)
         assert whole.planes.keys() == part.planes.keys() and all(
             np.array_equal(whole.planes[r], part.planes[r]) for r in whole.planes)
         assert np.array_equal(part.support, np.where(tested[i], whole.support, 0))
         assert (whole.support[~tested[i]] > 0).any()  # confirmed there, but never read
     shares = [m.mean() for m in tested.values()]
-    assert 0.05 < np.mean(shares) < 0.95, shares  # measured 0.44–0.63 of the pixels (the weak preset)
+    assert 0.05 < np.mean(shares) < 0.95, shares
