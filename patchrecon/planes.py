@@ -310,7 +310,7 @@ def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf:
 def turned_rays(store, i: int, j: int, rays: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
     """View ``i``'s pixel rays in source ``j``'s frame, (3, H·W) float32, and view i's centre there
     (3,): a point at depth d is rays·d + centre. ``rays``: view i's ``normals.pixel_rays`` when the
-    caller has them."""
+    caller has them, or those of some of its pixels ((N, 3): the result is then (3, N))."""
     from .fusion.geometry import relative_pose
     from .normals import pixel_rays
 

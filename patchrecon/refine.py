@@ -29,11 +29,17 @@ import cv2
 import numpy as np
 
 from .config import RefineConfig
-from .planes import seen_at
+from .planes import seen_at, turned_rays
 
 
 def _box(x: np.ndarray, window: int) -> np.ndarray:
     return cv2.boxFilter(x, -1, (window, window), borderType=cv2.BORDER_REFLECT)
+
+
+def patch_stats(grey: np.ndarray, window: int) -> tuple[np.ndarray, np.ndarray]:
+    """Mean and variance (H, W) of the ``window``² patches of a grey photo (H, W)."""
+    mean = _box(grey, window)
+    return mean, _box(grey * grey, window) - mean * mean
 
 
 def _ncc_cost(ref_mean, ref_var, mean, sq, cross, inside) -> np.ndarray:
@@ -67,13 +73,14 @@ class Scorer:
     refined pixel reaches. The patch sums are taken on the whole map (OpenCV's box filter) and read
     at the refined pixels. Each source's turned rays are computed once, for every depth."""
 
-    def __init__(self, store, i: int, sources: list[int], todo: np.ndarray, conf: RefineConfig):
+    def __init__(self, store, i: int, sources: list[int], todo: np.ndarray, conf: RefineConfig,
+                 ref_stats: tuple[np.ndarray, np.ndarray]):
+        """``ref_stats``: the reference grey photo's patch mean and variance (H, W) (``patch_stats``)."""
         from .normals import pixel_rays
 
         self.shape, self.window = todo.shape, conf.window
         self.ref = store.grey(i)
-        ref_mean = _box(self.ref, conf.window)
-        ref_var = _box(self.ref * self.ref, conf.window) - ref_mean * ref_mean
+        ref_mean, ref_var = ref_stats
         grown = cv2.dilate(todo.astype(np.uint8), np.ones((conf.window, conf.window), np.uint8))
         self.support = np.flatnonzero(grown)
         self.todo = np.flatnonzero(todo)
@@ -89,12 +96,9 @@ class Scorer:
 
     @staticmethod
     def _source(store, i: int, j: int, rays: np.ndarray) -> tuple:
-        from .fusion.geometry import relative_pose
-
-        R, t = relative_pose(store.scene.views[j].cam_from_world, store.scene.views[i].cam_from_world)
+        """Source ``j`` for the support's ``rays`` (S, 3): (its ``planes.turned_rays``, K, grey photo)."""
         hj, wj = store.depth(j).shape
-        turned = (np.asarray(R, np.float32) @ rays.T, np.asarray(t, np.float32))
-        return turned, store.scene.views[j].scaled_K(wj, hj), store.grey(j)
+        return turned_rays(store, i, j, rays), store.scene.views[j].scaled_K(wj, hj), store.grey(j)
 
     def at_support(self, depth: np.ndarray) -> np.ndarray:
         """A depth map (H, W) → its values on the support (S,)."""
@@ -167,14 +171,12 @@ def refine_view(store, i: int, sources: list[int], depth: np.ndarray, fixed: np.
     left alone) → (depth (H, W) float32, refined pixels, photometric confidence (H, W) float32: 1 −
     cost / 2 at the final depth on the textured pixels, 1 elsewhere; None unless
     ``conf.confidence``). ``store``: the workspace's maps."""
-    ref = store.grey(i)
-    ref_mean = _box(ref, conf.window)
-    ref_var = _box(ref * ref, conf.window) - ref_mean * ref_mean
+    ref_mean, ref_var = patch_stats(store.grey(i), conf.window)
     todo = (depth > 0) & ~fixed & (ref_var > conf.min_variance)
     if not todo.any() or not sources:
         return depth.astype(np.float32), 0, np.ones(depth.shape, np.float32) if conf.confidence else None
     d = depth.astype(np.float64)
-    scorer = Scorer(store, i, sources, todo, conf)
+    scorer = Scorer(store, i, sources, todo, conf, (ref_mean, ref_var))
     for _ in range(rounds(conf, depth.size)):
         if conf.propagate:
             d = propagate(scorer, d, conf)

@@ -75,7 +75,7 @@ def test_the_cost_on_the_refined_pixels_is_the_whole_maps_cost_there():
     import cv2
 
     from patchrecon.planes import warp_source
-    from patchrecon.refine import Scorer
+    from patchrecon.refine import Scorer, patch_stats
 
     store, truth = _pair(at_infinity=False, baseline=1.5, period=2.5)
     h, w = truth.shape
@@ -83,7 +83,7 @@ def test_the_cost_on_the_refined_pixels_is_the_whole_maps_cost_there():
     todo[5:30, 3:25] = True  # a block at the border: the reflected patch pixels are in the support
     todo[40:, 50:] = True
     conf = RefineConfig(window=7)
-    scorer = Scorer(store, 0, [1], todo, conf)
+    scorer = Scorer(store, 0, [1], todo, conf, patch_stats(store.grey(0), conf.window))
     assert todo.sum() == len(scorer.todo) < len(scorer.support) < h * w
     depth = truth * np.float32(1.004)
 
