@@ -46,8 +46,9 @@ demo: setup
 	$(VENV)/bin/patchrecon demo $(DEMO_OUT)
 
 # pytest runs the stages in its own process: the allocator the `patchrecon` command sets itself
-# (patchrecon/launch.py: transparent huge pages for malloc, where the kernel gives them on request)
-TUNED  := GLIBC_TUNABLES=$${GLIBC_TUNABLES:+$$GLIBC_TUNABLES:}glibc.malloc.hugetlb=1
+# (patchrecon/launch.py: transparent huge pages for malloc, where the kernel gives them on request;
+# nothing where it would not help, a tunable already set, or PATCHRECON_MALLOC=system)
+TUNED  = env $$($(VENV)/bin/python -m patchrecon.launch)
 
 test: setup
 	$(TUNED) $(VENV)/bin/pytest -q -m "not slow"

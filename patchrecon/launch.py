@@ -75,6 +75,14 @@ def applies() -> bool:
     return tuned_environment({}, _thp_mode(), _libc()) is not None
 
 
+def environment_line() -> str:
+    """``GLIBC_TUNABLES=…`` as ``ensure_allocator`` would set it for this process's environment, or ''
+    when it would change nothing: for a command that starts another process as its own (``make
+    test`` runs ``env $(python -m patchrecon.launch) pytest``, whose stages run in pytest's process)."""
+    env = tuned_environment(dict(os.environ), _thp_mode(), _libc())
+    return f"GLIBC_TUNABLES={env['GLIBC_TUNABLES']}" if env is not None else ""
+
+
 def ensure_allocator() -> None:
     """Re-execute this process with the tuned allocator when it would change something (see the
     module docstring); returns only when the process goes on as it is (also if exec fails)."""
@@ -96,3 +104,7 @@ def main() -> int:
     from .cli import main as cli_main
 
     return cli_main()
+
+
+if __name__ == "__main__":
+    print(environment_line())

@@ -73,3 +73,23 @@ def test_a_script_read_from_stdin_is_not_reexecuted():
     out = subprocess.run([sys.executable, "-"], input=code, env=env, capture_output=True, text=True,
                          timeout=60, check=True).stdout.split()
     assert out == ["None"]
+
+
+def test_the_line_for_make_test_follows_the_same_rule(monkeypatch):
+    """``make test`` sets pytest's environment from ``python -m patchrecon.launch``: the tunable where
+    ``ensure_allocator`` would add it, nothing over a user's own setting or the opt-out."""
+    monkeypatch.delenv("GLIBC_TUNABLES", raising=False)
+    monkeypatch.delenv(launch.OFF, raising=False)
+    expected = f"GLIBC_TUNABLES={launch.TUNABLE}" if launch.applies() else ""
+    assert launch.environment_line() == expected
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.hugetlb=0")
+    assert launch.environment_line() == ""
+    monkeypatch.setenv("GLIBC_TUNABLES", "glibc.malloc.arena_max=2")
+    assert launch.environment_line() == (f"GLIBC_TUNABLES=glibc.malloc.arena_max=2:{launch.TUNABLE}"
+                                         if launch.applies() else "")
+    arena = launch.environment_line()
+    done = subprocess.run([sys.executable, "-m", "patchrecon.launch"], capture_output=True, text=True,
+                          env=dict(os.environ), check=True)
+    assert done.stdout.strip() == arena  # what the Makefile reads
+    monkeypatch.setenv(launch.OFF, "system")
+    assert launch.environment_line() == ""
