@@ -131,6 +131,27 @@ def test_ssim_of_identical_images_is_one():
     assert 0.25 < ssim_loss(x, y[:, None], valid).item() <= 1.0
 
 
+def test_ssim_window_means_equal_average_pooling_and_its_gradient():
+    """The separable 3×3 window sums give avg_pool2d's means (reflection padded) and gradients."""
+    import torch.nn.functional as F
+
+    from patchrecon.losses.ssim import _pool
+
+    x = torch.rand(2, 3, 9, 13, generator=torch.Generator().manual_seed(4), requires_grad=True)
+    ref = F.avg_pool2d(F.pad(x, (1, 1, 1, 1), mode="reflect"), kernel_size=3, stride=1)
+    out = _pool(x)
+    assert out.shape == x.shape
+    assert (out - ref).abs().max().item() < 1e-6
+    # a corner mean reads the reflected row/column: (x00 + 2·x01 + 2·x10 + 4·x11) / 9
+    c = x[0, 0].detach()
+    corner = (c[0, 0] + 2 * c[0, 1] + 2 * c[1, 0] + 4 * c[1, 1]) / 9
+    assert out[0, 0, 0, 0].item() == pytest.approx(corner.item(), abs=1e-6)
+    w = torch.rand(x.shape, generator=torch.Generator().manual_seed(5))
+    g_ref, = torch.autograd.grad((ref * w).sum(), x)
+    g, = torch.autograd.grad((out * w).sum(), x)
+    assert (g - g_ref).abs().max().item() < 1e-6 and g.abs().sum() > 0
+
+
 def test_image_norms():
     x = torch.rand(2, 3, 3, 8, 8)
     assert torch.equal(normalize_images(x, "unit"), x)

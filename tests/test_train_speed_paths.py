@@ -29,10 +29,16 @@ def _taps(B=2, D=3, h=5, w=7, Hs=6, Ws=8, seed=0):
     return idx, wts, B * per_image
 
 
-def test_splat_rows_is_bit_identical_to_splat_taps() -> None:
+@pytest.mark.parametrize("channels", [5, 8, 16])
+def test_splat_rows_is_bit_identical_to_splat_taps(channels: int) -> None:
+    """Odd C accumulates float32 elements, even C complex64 pairs: both equal index_add_ bit for bit."""
     idx, wts, rows = _taps()
-    g = torch.randn(idx.shape[0], 5, generator=torch.Generator().manual_seed(1))
-    assert torch.equal(costvolume.splat_rows(g, idx, wts, rows), splat_taps(g, idx, wts, rows))
+    g = torch.randn(idx.shape[0], channels, generator=torch.Generator().manual_seed(1))
+    fast = costvolume.splat_rows(g, idx, wts, rows)
+    assert fast.dtype == torch.float32 and fast.shape == (rows, channels)
+    assert fast.abs().sum() > 0
+    assert torch.equal(fast, splat_taps(g, idx, wts, rows))
+    assert torch.equal(costvolume.splat_rows(g.t().contiguous().t(), idx, wts, rows), fast)  # strided g
 
 
 def _batch(tmp_path):

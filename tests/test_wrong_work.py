@@ -122,7 +122,7 @@ def compiled_everywhere(monkeypatch):
     monkeypatch.setattr(fasttaps, "MIN_SAMPLES", 0)
     for key, value in list(fasttaps._STATE.items()):
         monkeypatch.setitem(fasttaps._STATE, key, value)
-    fasttaps._STATE.update(enabled=True, fn=None, var=None)
+    fasttaps._STATE.update(enabled=True, fn=None, var=None, splat=None)
     return fasttaps._STATE
 
 
@@ -142,6 +142,32 @@ def test_compiled_cost_volume_matches_eager(compiled_everywhere) -> None:
     assert compiled_everywhere["fn"] is not None and compiled_everywhere["var"] is not None
     assert compiled_everywhere["enabled"]  # no fallback happened
     assert (compiled - eager).abs().max() < 1e-3 * 6.0
+
+
+def test_compiled_splat_is_bit_identical_to_the_eager_table_gradient(compiled_everywhere) -> None:
+    """Training's table gradient through the compiled serial loop equals index_add_ bit for bit."""
+    import os
+    import shutil
+
+    from patchrecon.models import costvolume
+    from patchrecon.models.warping import splat_taps
+
+    if not any(shutil.which(c) for c in (os.environ.get("CXX", "g++"), "g++", "clang++")):
+        pytest.skip("no C++ compiler for torch.compile: runs here take the eager fallback")
+    gen = torch.Generator().manual_seed(3)
+    Hs, Ws, N = 20, 30, 5000
+    row = Ws + 3
+    base = torch.randint(0, Hs + 2, (N,), generator=gen) * row + torch.randint(0, Ws + 2, (N,), generator=gen)
+    idx = base[:, None] + torch.tensor([0, 1, row, row + 1])
+    wts = torch.rand(N, 4, generator=gen)
+    rows = (Hs + 3) * row
+    for C in (8, 5):
+        g = torch.randn(N, C, generator=gen)
+        with torch.no_grad():  # as in the backward pass
+            fast = costvolume.splat_rows(g, idx, wts, rows)
+        assert compiled_everywhere["splat"] is not None and compiled_everywhere["enabled"]
+        assert fast.shape == (rows, C) and fast.abs().sum() > 0
+        assert torch.equal(fast, splat_taps(g, idx, wts, rows))
 
 
 def test_a_failed_compile_falls_back_to_eager_with_one_warning(compiled_everywhere, monkeypatch,

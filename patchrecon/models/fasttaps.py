@@ -6,6 +6,12 @@ V sampled views (sum, sum of squares, mean, cast) becomes one pass over the samp
 ~2V + 3 (stage 2 of 640×480, 4 sources: 0.35 → 0.12 s on one core). Used only where it pays:
 large sweeps, no autograd, a working compiler. The first call compiles (seconds; Inductor caches
 on disk), shapes are dynamic; any failure falls back to eager for good.
+
+Training's table gradient (the splat of the sample gradients onto the source feature table,
+``costvolume.splat_rows``) is an accumulating scatter that torch runs on one thread at ~4 ns an
+element. Compiled with ``cpp.threads = 1`` Inductor writes it as one serial loop of vector
+read-add-writes, no atomics: the same additions in the same order (bit-identical, tested), 4–5×
+faster on the 2-core AVX2 EPYC (640×512 sweeps, C 8–32: 0.40–0.56 s → 0.11–0.16 s a source).
 """
 
 from __future__ import annotations
@@ -17,7 +23,7 @@ from ..log import logger
 MIN_SAMPLES = 1 << 21
 """Sweeps with fewer samples (D·H·W) stay eager (no compile for tests and small images)."""
 
-_STATE: dict = {"enabled": True, "fn": None, "var": None}
+_STATE: dict = {"enabled": True, "fn": None, "var": None, "splat": None}
 
 
 def set_enabled(enabled: bool) -> None:
@@ -51,12 +57,12 @@ def fast_taps(a, b, d, Hs: int, Ws: int, eps: float):
     return _compiled("fn", taps_math, "taps", a, b, d, Hs, Ws, eps)
 
 
-def _compiled(key: str, fn, what: str, *args):
-    """``fn`` compiled once (cached under ``_STATE[key]``) applied to ``args``; on any failure (no
-    compiler, unsupported platform…) one warning, None, and eager for good."""
+def _compiled(key: str, fn, what: str, *args, options: dict | None = None):
+    """``fn`` compiled once (cached under ``_STATE[key]``, Inductor ``options``) applied to ``args``; on
+    any failure (no compiler, unsupported platform…) one warning, None, and eager for good."""
     try:
         if _STATE[key] is None:
-            _STATE[key] = torch.compile(fn, dynamic=True)
+            _STATE[key] = torch.compile(fn, dynamic=True, options=options)
         return _STATE[key](*args)
     except Exception as e:
         logger.warning(f"compiled cost-volume {what} unavailable, eager instead: {type(e).__name__}: {e}")
@@ -88,3 +94,21 @@ def fast_variance(ref: torch.Tensor, xs: list[torch.Tensor], out_dtype: torch.dt
             or torch.is_grad_enabled() and any(x.requires_grad for x in (ref, *xs)):
         return None
     return _compiled("var", variance_math, "variance", ref, xs, out_dtype)
+
+
+def splat_math(g: torch.Tensor, idx: torch.Tensor, wts: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
+    """Eager reference of the compiled splat: out (rows, C) float32 += Σ_k wts[:, k]·g at rows idx[:, k],
+    tap after tap (g (N, C) float32, idx (N, 4) int64, wts (N, 4) float32); returns out."""
+    for k in range(4):
+        out.index_put_((idx[:, k],), g * wts[:, k : k + 1], accumulate=True)
+    return out
+
+
+def fast_splat(g: torch.Tensor, idx: torch.Tensor, wts: torch.Tensor, rows: int) -> torch.Tensor | None:
+    """The compiled ``splat_math`` into a fresh (rows, C) float32 table, or None where it does not
+    apply (off, small, not the CPU, autograd recording: the caller goes eager)."""
+    if not _STATE["enabled"] or g.numel() < MIN_SAMPLES or g.device.type != "cpu" or torch.is_grad_enabled():
+        return None
+    out = torch.zeros(rows, g.shape[1], dtype=torch.float32, device=g.device)
+    serial = {"cpp.threads": 1}  # no OpenMP loop, hence no atomics: a plain read-add-write per vector
+    return _compiled("splat", splat_math, "splat", g.float(), idx, wts.float(), out, options=serial)
