@@ -120,9 +120,10 @@ def _small_inputs(H=64, W=96, V=3):
 def compiled_everywhere(monkeypatch):
     """The compiled taps / variance on every sweep (not only on large ones); state restored after."""
     monkeypatch.setattr(fasttaps, "MIN_SAMPLES", 0)
+    monkeypatch.setattr(fasttaps, "SPLAT_MIN_ELEMENTS", 0)
     for key, value in list(fasttaps._STATE.items()):
         monkeypatch.setitem(fasttaps._STATE, key, value)
-    fasttaps._STATE.update(enabled=True, fn=None, var=None, splat=None)
+    fasttaps._STATE.update(enabled=True, failed=False, fn=None, var=None, splat=None)
     return fasttaps._STATE
 
 
@@ -161,11 +162,12 @@ def test_compiled_splat_is_bit_identical_to_the_eager_table_gradient(compiled_ev
     idx = base[:, None] + torch.tensor([0, 1, row, row + 1])
     wts = torch.rand(N, 4, generator=gen)
     rows = (Hs + 3) * row
+    fasttaps.set_enabled(False)  # the depth stage's switch for its sweeps does not reach training
     for C in (8, 5):
         g = torch.randn(N, C, generator=gen)
         with torch.no_grad():  # as in the backward pass
             fast = costvolume.splat_rows(g, idx, wts, rows)
-        assert compiled_everywhere["splat"] is not None and compiled_everywhere["enabled"]
+        assert compiled_everywhere["splat"] is not None and not compiled_everywhere["failed"]
         assert fast.shape == (rows, C) and fast.abs().sum() > 0
         assert torch.equal(fast, splat_taps(g, idx, wts, rows))
 
@@ -184,7 +186,7 @@ def test_a_failed_compile_falls_back_to_eager_with_one_warning(compiled_everywhe
 
     monkeypatch.setattr(torch, "compile", no_compiler)
     got = _forward(model, args)
-    assert not compiled_everywhere["enabled"]  # eager for good
+    assert not compiled_everywhere["enabled"] and compiled_everywhere["failed"]  # eager for good
     torch.testing.assert_close(got, eager, rtol=0, atol=0)
     warnings = [r.getMessage() for r in caplog.records if r.levelname == "WARNING"]
     assert len(warnings) == 1 and "eager instead" in warnings[0] and "no C++ compiler" in warnings[0]

@@ -22,13 +22,19 @@ from ..log import logger
 
 MIN_SAMPLES = 1 << 21
 """Sweeps with fewer samples (D·H·W) stay eager (no compile for tests and small images)."""
+SPLAT_MIN_ELEMENTS = 1 << 23
+"""Table gradients of fewer elements (samples × channels) stay eager: compiling the splat costs a process
+5 s with Inductor's disk cache warm and 13 s cold, and saves ~1.5 ns an element and tap, so a
+training of a few dozen steps pays it back from 320×256 crops up (160×128 crops stay eager)."""
 
-_STATE: dict = {"enabled": True, "fn": None, "var": None, "splat": None}
+_STATE: dict = {"enabled": True, "failed": False, "fn": None, "var": None, "splat": None}
+"""``enabled``: the sweeps' kernels (the depth stage switches them per run); ``failed``: a compile failed in
+this process, so every kernel, the training splat included, stays eager."""
 
 
 def set_enabled(enabled: bool) -> None:
     """Switch the compiled path on / off (``ModelConfig.compile_taps``)."""
-    _STATE["enabled"] = bool(enabled)
+    _STATE["enabled"] = bool(enabled) and not _STATE["failed"]
 
 
 def taps_math(a: torch.Tensor, b: torch.Tensor, d: torch.Tensor, Hs: int, Ws: int, eps: float):
@@ -66,7 +72,7 @@ def _compiled(key: str, fn, what: str, *args, options: dict | None = None):
         return _STATE[key](*args)
     except Exception as e:
         logger.warning(f"compiled cost-volume {what} unavailable, eager instead: {type(e).__name__}: {e}")
-        _STATE["enabled"] = False
+        _STATE["enabled"], _STATE["failed"] = False, True
         return None
 
 
@@ -106,8 +112,10 @@ def splat_math(g: torch.Tensor, idx: torch.Tensor, wts: torch.Tensor, out: torch
 
 def fast_splat(g: torch.Tensor, idx: torch.Tensor, wts: torch.Tensor, rows: int) -> torch.Tensor | None:
     """The compiled ``splat_math`` into a fresh (rows, C) float32 table, or None where it does not
-    apply (off, small, not the CPU, autograd recording: the caller goes eager)."""
-    if not _STATE["enabled"] or g.numel() < MIN_SAMPLES or g.device.type != "cpu" or torch.is_grad_enabled():
+    apply (a compile failed, small, not the CPU, autograd recording: the caller goes eager). Independent of
+    ``set_enabled``, which the depth stage sets for its sweeps (a pseudo-label pass between trainings)."""
+    small = g.numel() < SPLAT_MIN_ELEMENTS
+    if _STATE["failed"] or small or g.device.type != "cpu" or torch.is_grad_enabled():
         return None
     out = torch.zeros(rows, g.shape[1], dtype=torch.float32, device=g.device)
     serial = {"cpp.threads": 1}  # no OpenMP loop, hence no atomics: a plain read-add-write per vector
