@@ -120,7 +120,7 @@ def splat_rows(g: torch.Tensor, idx: torch.Tensor, wts: torch.Tensor, rows: int)
     out = torch.zeros(rows, C, dtype=torch.float32, device=g.device)
     g = g.float()
     buf = torch.empty(g.shape, dtype=torch.float32, device=g.device)  # one product buffer for the 4 taps
-    paired = C % 2 == 0
+    paired = C % 2 == 0 and g.device.type == "cpu"  # the CPU kernel's cost is per element
     acc, vals = (out.view(torch.complex64), buf.view(torch.complex64)) if paired else (out, buf)
     for k in range(4):
         torch.mul(g, wts[:, k : k + 1], out=buf)
