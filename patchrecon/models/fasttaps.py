@@ -22,10 +22,11 @@ from ..log import logger
 
 MIN_SAMPLES = 1 << 21
 """Sweeps with fewer samples (D·H·W) stay eager (no compile for tests and small images)."""
-SPLAT_MIN_ELEMENTS = 1 << 23
-"""Table gradients of fewer elements (samples × channels) stay eager: compiling the splat costs a process
-5 s with Inductor's disk cache warm and 13 s cold, and saves ~1.5 ns an element and tap, so a
-training of a few dozen steps pays it back from 320×256 crops up (160×128 crops stay eager)."""
+SPLAT_MIN_ELEMENTS = 1 << 21
+"""Table gradients of fewer elements (samples × channels) stay eager (tests, tiny crops). Compiling the
+splat adds 3–5 s to a process's first step with Inductor's disk cache warm (13 s cold) and saves
+~0.3 s a step already on 160×128 crops (2.0 → 1.7 s, 2 threads): it pays back after ~15 steps, and
+an adaptation runs at least ``selfsup.min_steps`` = 20."""
 
 _STATE: dict = {"enabled": True, "failed": False, "fn": None, "var": None, "splat": None}
 """``enabled``: the sweeps' kernels (the depth stage switches them per run); ``failed``: a compile failed in
