@@ -328,9 +328,22 @@ def test_fused_variance_math_equals_the_variance_over_views():
 
 
 @pytest.mark.slow
-def test_compiled_variance_equals_eager():
+def test_compiled_sampled_variance_equals_eager():
+    """The fused compiled sampling + variance equals embedding_bag samples through variance_math."""
     from patchrecon.models import fasttaps
+    from patchrecon.models.warping import sample_taps
 
-    ref, xs = _views(D=8, h=100, W=400, C=8, S=4)
-    got = fasttaps.fast_variance(ref, xs, torch.float32)
-    assert got is not None and torch.allclose(got, fasttaps.variance_math(ref, xs, torch.float32), atol=1e-5)
+    gen = torch.Generator().manual_seed(5)
+    B, D, h, W, C, S, rows = 1, 8, 100, 400, 8, 4, 50_000
+    N = B * D * h * W
+    ref = torch.randn(B, 1, h, W, C, generator=gen)
+    tables = [torch.randn(rows, C, generator=gen) for _ in range(S)]
+    taps = []
+    for _ in range(S):
+        base = torch.randint(0, rows - 404, (N, 1), generator=gen)
+        taps.append((base + torch.tensor([0, 1, 403, 404]), torch.rand(N, 4, generator=gen)))
+    got = fasttaps.fast_sampled_variance(ref, tables, taps, D, torch.float32)
+    xs = [sample_taps(t, i, w).view(B, D, h, W, C) for t, (i, w) in zip(tables, taps, strict=True)]
+    want = fasttaps.variance_math(ref, xs, torch.float32)
+    assert got is not None and got.shape == (B, D, h, W, C)
+    assert torch.allclose(got, want, atol=1e-4) and want.abs().mean() > 0.5

@@ -123,7 +123,7 @@ def compiled_everywhere(monkeypatch):
     monkeypatch.setattr(fasttaps, "SPLAT_MIN_ELEMENTS", 0)
     for key, value in list(fasttaps._STATE.items()):
         monkeypatch.setitem(fasttaps._STATE, key, value)
-    fasttaps._STATE.update(enabled=True, failed=False, fn=None, var=None, splat=None)
+    fasttaps._STATE.update(enabled=True, failed=False, fn=None, svar=None, splat=None)
     return fasttaps._STATE
 
 
@@ -140,7 +140,7 @@ def test_compiled_cost_volume_matches_eager(compiled_everywhere) -> None:
     eager = _forward(model, args)
     fasttaps.set_enabled(True)
     compiled = _forward(model, args)
-    assert compiled_everywhere["fn"] is not None and compiled_everywhere["var"] is not None
+    assert compiled_everywhere["fn"] is not None and compiled_everywhere["svar"] is not None
     assert compiled_everywhere["enabled"]  # no fallback happened
     assert (compiled - eager).abs().max() < 1e-3 * 6.0
 

@@ -16,7 +16,7 @@ import math
 
 import torch
 
-from .fasttaps import fast_splat, fast_variance, variance_applies
+from .fasttaps import fast_sampled_variance, fast_splat, variance_applies
 from .warping import sample_taps, splat_taps
 
 FAST_SPLAT = [True]
@@ -64,11 +64,9 @@ class _Variance(torch.autograd.Function):
         shape = (B, D, h, W, C)
         r = ref.unsqueeze(1)
         if not any(ctx.needs_input_grad) and variance_applies(B * D * h * W * C, ref.device):  # inference
-            xs = [sample_taps(t, idx, wts).view(shape) for t, (idx, wts) in zip(tables, taps, strict=True)]
-            var = fast_variance(r, xs, out_dtype)
+            var = fast_sampled_variance(r, tables, taps, D, out_dtype)
             if var is not None:
                 return var
-            del xs
         x = sample_taps(tables[0], *taps[0]).view(shape)
         total = x + r
         total_sq = torch.addcmul(r * r, x, x)

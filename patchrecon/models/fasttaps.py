@@ -1,9 +1,11 @@
 """The per-sample arithmetic of the plane sweep as ``torch.compile``d CPU kernels (optional).
 
 Building the bilinear taps of a cost volume is ~25 element-wise passes in eager PyTorch; Inductor
-fuses them into one loop, 3–4× faster on the CPU (measured at 1600×1200). Likewise the variance of
-V sampled views (sum, sum of squares, mean, cast) becomes one pass over the samples instead of
-~2V + 3 (stage 2 of 640×480, 4 sources: 0.35 → 0.12 s on one core). Used only where it pays:
+fuses them into one loop, 3–4× faster on the CPU (measured at 1600×1200). Likewise the bilinear
+sampling of the V − 1 sources and the variance of the V views (sum, sum of squares, mean, cast)
+become one loop that reads each source's four taps and writes the variance, instead of an
+``embedding_bag`` per source whose sampled volume is written and read back, then ~2V + 3 passes
+(a 1600×1200 view, 5 views, fp32: 18.3–20.3 → 14.3–15.0 s). Used only where it pays:
 large sweeps, no autograd, a working compiler. The first call compiles (seconds; Inductor caches
 on disk), shapes are dynamic; any failure falls back to eager for good.
 
@@ -28,7 +30,7 @@ splat adds 3–5 s to a process's first step with Inductor's disk cache warm (13
 ~0.3 s a step already on 160×128 crops (2.0 → 1.7 s, 2 threads): it pays back after ~15 steps, and
 an adaptation runs at least ``selfsup.min_steps`` = 20."""
 
-_STATE: dict = {"enabled": True, "failed": False, "fn": None, "var": None, "splat": None}
+_STATE: dict = {"enabled": True, "failed": False, "fn": None, "svar": None, "splat": None}
 """``enabled``: the sweeps' kernels (the depth stage switches them per run); ``failed``: a compile failed in
 this process, so every kernel, the training splat included, stays eager."""
 
@@ -91,16 +93,36 @@ def variance_math(ref: torch.Tensor, xs: list[torch.Tensor], out_dtype: torch.dt
 
 
 def variance_applies(elements: int, device: torch.device) -> bool:
-    """Whether ``fast_variance`` will run for a band of ``elements`` (B·D·h·W·C) on ``device``."""
+    """Whether ``fast_sampled_variance`` will run for a band of ``elements`` (B·D·h·W·C) on ``device``."""
     return _STATE["enabled"] and elements >= MIN_SAMPLES and device.type == "cpu"
 
 
-def fast_variance(ref: torch.Tensor, xs: list[torch.Tensor], out_dtype: torch.dtype) -> torch.Tensor | None:
-    """The compiled ``variance_math``, or None where it does not apply (caller goes eager)."""
-    if not variance_applies(xs[0].numel(), ref.device) \
-            or torch.is_grad_enabled() and any(x.requires_grad for x in (ref, *xs)):
+def sampled_variance_math(ref: torch.Tensor, tables: list[torch.Tensor], idxs: list[torch.Tensor],
+                          wtss: list[torch.Tensor], depths: int, out_dtype: torch.dtype) -> torch.Tensor:
+    """Eager reference of the fused sampling + variance: ref (B, 1, h, W, C), per source its table
+    (rows, C), taps idx (N, 4) int64 and wts (N, 4), N = B·depths·h·W → ``variance_math`` of the
+    bilinear samples Σ_k wts[:, k]·table[idx[:, k]], which are never stored."""
+    B, _, h, W, C = ref.shape
+    xs = []
+    for table, idx, wts in zip(tables, idxs, wtss, strict=True):
+        x = table[idx[:, 0]] * wts[:, 0:1]
+        for k in range(1, 4):
+            x = x + table[idx[:, k]] * wts[:, k : k + 1]
+        xs.append(x.view(B, depths, h, W, C))
+    return variance_math(ref, xs, out_dtype)
+
+
+def fast_sampled_variance(ref: torch.Tensor, tables: list[torch.Tensor], taps: list, depths: int,
+                          out_dtype: torch.dtype) -> torch.Tensor | None:
+    """The compiled ``sampled_variance_math`` (inference), or None where it does not apply. One loop
+    reads the four taps of every source and writes the variance: the V − 1 sampled volumes are
+    neither written nor read back (640×480, 4 sources: stage 3, C 8, 0.166 → 0.076 s; stage 2,
+    C 16, 0.168 → 0.128 s; stage 1, C 32, even)."""
+    elements = taps[0][0].shape[0] * ref.shape[-1]
+    if not variance_applies(elements, ref.device) or torch.is_grad_enabled() and ref.requires_grad:
         return None
-    return _compiled("var", variance_math, "variance", ref, xs, out_dtype)
+    return _compiled("svar", sampled_variance_math, "sampled variance", ref, list(tables),
+                     [i for i, _ in taps], [w.to(tables[0].dtype) for _, w in taps], depths, out_dtype)
 
 
 def splat_math(g: torch.Tensor, idx: torch.Tensor, wts: torch.Tensor, out: torch.Tensor) -> torch.Tensor:
