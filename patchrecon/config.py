@@ -632,7 +632,9 @@ class DepthConfig:
     view's time (2-core AVX2 EPYC, fp32, seconds per view eager → compiled, medians of the 3 calls
     after the first: 640×480 7.3 → 7.3, 1280×960 27.4 → 24.9). On ``make demo`` (12 views of
     480×360, 2.1 Mpx) the compiled variance cost 17.5 s of a cold first view (20.9 s against 3.4 s
-    eager) and saved nothing after."""
+    eager) and saved nothing after. Since the compiled loop also samples the sources
+    (``fasttaps.fast_sampled_variance``) it saves ~a quarter of a view at 1600×1200 and 2000×1504; the
+    threshold itself was not measured again."""
     feature_cache_mb: float = 512.0
     """Memory (MiB) the depth stage keeps the views' 2D features in, for the next references that
     take them as sources (``models.mvsnet.FeatureCache``; 0: recompute them for every reference).
