@@ -633,8 +633,9 @@ class DepthConfig:
     after the first: 640×480 7.3 → 7.3, 1280×960 27.4 → 24.9). On ``make demo`` (12 views of
     480×360, 2.1 Mpx) the compiled variance cost 17.5 s of a cold first view (20.9 s against 3.4 s
     eager) and saved nothing after. Since the compiled loop also samples the sources
-    (``fasttaps.fast_sampled_variance``) it saves ~a quarter of a view at 1600×1200 and 2000×1504; the
-    threshold itself was not measured again."""
+    (``fasttaps.fast_sampled_variance``) it saves ~a quarter of a view at 1600×1200 and 2000×1504;
+    templeSR's depth stage (13 views of 640×480, 4 Mpx, compile included) came out even: 50.4 / 35.3 s
+    compiled against 47.9 / 39.2 s eager (alternated), so the threshold stays."""
     feature_cache_mb: float = 512.0
     """Memory (MiB) the depth stage keeps the views' 2D features in, for the next references that
     take them as sources (``models.mvsnet.FeatureCache``; 0: recompute them for every reference).
