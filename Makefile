@@ -20,6 +20,17 @@ sysdeps:
 	    echo "open3d needs libusb-1.0-0: run  sudo apt-get install -y libusb-1.0-0"; exit 1; \
 	  fi; \
 	fi
+	@# tcmalloc, the allocator the patchrecon command preloads (patchrecon/launch.py; optional: without
+	@# it glibc's, with huge pages)
+	@if ! ldconfig -p 2>/dev/null | grep -q 'libtcmalloc_minimal.so.4'; then \
+	  if [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then \
+	    echo "installing libtcmalloc-minimal4 (the allocator the patchrecon command preloads)"; \
+	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libtcmalloc-minimal4) >/dev/null \
+	      || echo "libtcmalloc-minimal4 could not be installed: glibc's allocator is used instead"; \
+	  else \
+	    echo "for faster depth and training: sudo apt-get install -y libtcmalloc-minimal4 (optional)"; \
+	  fi; \
+	fi
 	@# headless Chromium for the report's browser test (optional: that test skips without it)
 	@if ! command -v chromium >/dev/null 2>&1; then \
 	  if [ "$$(id -u)" = "0" ]; then \
@@ -46,8 +57,9 @@ demo: setup
 	$(VENV)/bin/patchrecon demo $(DEMO_OUT)
 
 # pytest runs the stages in its own process: the allocator the `patchrecon` command sets itself
-# (patchrecon/launch.py: transparent huge pages for malloc, where the kernel gives them on request;
-# nothing where it would not help, a tunable already set, or PATCHRECON_MALLOC=system)
+# (patchrecon/launch.py: tcmalloc preloaded where installed, else transparent huge pages for glibc's
+# malloc where the kernel gives them on request; nothing where neither helps, an allocator or the
+# tunable already set, or PATCHRECON_MALLOC=system)
 TUNED  = env $$($(VENV)/bin/python -m patchrecon.launch)
 
 test: setup
