@@ -241,5 +241,5 @@ def main(argv: list[str] | None = None) -> int:
 if __name__ == "__main__":
     from patchrecon.launch import ensure_allocator
 
-    ensure_allocator()  # transparent huge pages for the tensors (patchrecon.launch): one re-exec
+    ensure_allocator()  # tcmalloc, else glibc with huge pages (patchrecon.launch): one re-exec
     sys.exit(main())

@@ -604,5 +604,5 @@ def machine(device: str) -> str:
 if __name__ == "__main__":
     from patchrecon.launch import ensure_allocator
 
-    ensure_allocator()  # transparent huge pages for the tensors (patchrecon.launch): one re-exec
+    ensure_allocator()  # tcmalloc, else glibc with huge pages (patchrecon.launch): one re-exec
     sys.exit(main())
