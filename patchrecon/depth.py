@@ -36,7 +36,7 @@ from .models.mvsnet import FeatureCache
 from .normals import normals_from_depth
 from .runtime import autocast, bf16_supported, load_weights, setup_device
 from .scene import Scene, View
-from .utils import timed
+from .utils import release_free_memory, timed
 from .views.geometry import ground_depths
 from .workspace import Workspace, atomic_path
 
@@ -297,6 +297,7 @@ def main(conf: DepthConfig, model_conf: ModelConfig, ws: Path, overwrite: bool =
             raise PatchreconError(f"depth: {len(result['lost'])} of {len(todo)} views lost ("
                                   f"{result['lost_reason']}): {', '.join(result['lost'][:10])}; the others "
                                   "are written: rerun the same command to compute the rest")
+    release_free_memory()  # the sweeps' freed blocks, before the planes pass allocates its own
     planes.main(conf.planes, ws, fusion, overwrite=overwrite, refine=conf.refine)
     return ws.depth
 

@@ -12,7 +12,9 @@ Two remedies, the first that applies:
    next blocks instead of unmapping them and hands them back to the system gradually. On templeSR's
    depth stage (13 views, network + planes pass; 2-core AMD EPYC, fp32; ``pipelines/bench_allocator.py``,
    alternated runs): system time 22.5 → 3.1 s, wall 66.1 → 51.7 s (medians of 3), peak RSS
-   2118 → 1874 MB; the same maps (the allocator does not change arithmetic).
+   2118 → 1874 MB; the same maps (the allocator does not change arithmetic). What it keeps it keeps
+   for blocks of the same sizes: Sceaux's run (one each) 469 → 320 s but a peak of 6.0 → 7.6 GB, with
+   the free pages handed back between passes (``utils.release_free_memory``; 8.6 GB without).
 2. else glibc with transparent huge pages asked for (its tunable ``glibc.malloc.hugetlb=1``:
    ``madvise(MADV_HUGEPAGE)`` on what malloc maps, honoured in THP mode 'madvise', this machine's), so a
    fault maps 2 MiB: the same stage 72.6 → 55.2 s, 14.0M → 0.53M minor faults, system time 39.3 →

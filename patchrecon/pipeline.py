@@ -14,7 +14,7 @@ from .config import PipelineConfig, dump_yaml
 from .errors import Interrupted, PatchreconError
 from .executor import Executor, open_executor
 from .log import console, logger, recorded_warnings
-from .utils import peak_rss_mb
+from .utils import peak_rss_mb, release_free_memory
 from .workspace import Workspace
 
 
@@ -108,6 +108,8 @@ def run_stage(stage: str, conf: PipelineConfig, images: Path, ws: Workspace, opt
         STAGE_RUNNERS[stage](conf, images, ws, opts)
     except KeyboardInterrupt as e:
         raise Interrupted(where_stopped(conf, ws, stage)) from e
+    finally:
+        release_free_memory()  # what the stage freed, before the next one allocates its own
 
 
 def where_stopped(conf: PipelineConfig, ws: Workspace, stage: str) -> str:

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import ctypes
 import os
 import random
 import resource
@@ -22,6 +23,20 @@ def peak_rss_mb() -> float:
     """Peak resident set size of this process in MiB (ru_maxrss is KiB on Linux, bytes on macOS)."""
     rss = resource.getrusage(resource.RUSAGE_SELF).ru_maxrss
     return rss / (1024 * 1024) if sys.platform == "darwin" else rss / 1024
+
+
+def release_free_memory() -> bool:
+    """Hand the free pages the allocator keeps back to the system, where it keeps them: tcmalloc
+    (preloaded by ``patchrecon.launch``) holds every freed block for the next ones, so a pass whose
+    blocks have other sizes (the planes pass after the network's sweeps) would add its own on top
+    (Sceaux's depth stage: 6.8 GB of network sweeps, then 8.3 GB in the planes pass). Called between
+    passes; returns False where the allocator has no such call (glibc returns its large blocks itself)."""
+    try:
+        release = ctypes.CDLL(None).MallocExtension_ReleaseFreeMemory
+    except (AttributeError, OSError):
+        return False
+    release()
+    return True
 
 
 @contextmanager

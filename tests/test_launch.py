@@ -135,3 +135,30 @@ def test_the_line_for_make_test_follows_the_same_rule(monkeypatch):
     assert launch.environment_line() == f"LD_PRELOAD={TC}"
     monkeypatch.setenv(launch.OFF, "system")
     assert launch.environment_line() == ""
+
+
+RELEASE_CHILD = """
+import numpy as np
+from patchrecon.utils import release_free_memory
+def rss_mb():
+    return int(open("/proc/self/statm").read().split()[1]) * 4096 / 2**20
+x = np.ones(512 << 20, dtype=np.uint8)  # 512 MiB, touched
+del x
+kept = rss_mb()
+released = release_free_memory()
+print(released, kept, rss_mb())
+"""
+
+
+@pytest.mark.skipif(not launch.uses_tcmalloc(), reason="needs tcmalloc (libtcmalloc-minimal4)")
+def test_free_memory_goes_back_to_the_system_between_passes_under_tcmalloc():
+    env = {k: v for k, v in os.environ.items() if k not in CLEAN}
+    runs = {}
+    for name, extra in (("tcmalloc", {"LD_PRELOAD": launch.find_tcmalloc()}), ("glibc", {})):
+        out = subprocess.run([sys.executable, "-c", RELEASE_CHILD], env={**env, **extra}, capture_output=True,
+                             text=True, timeout=60, check=True).stdout.split()
+        runs[name] = (out[0] == "True", float(out[1]), float(out[2]))
+    released, kept, after = runs["tcmalloc"]
+    assert released and kept - after > 400, runs  # tcmalloc kept the freed 512 MiB until asked
+    released, kept, after = runs["glibc"]
+    assert not released and kept < 300, runs  # glibc unmapped the block on free: nothing to ask
