@@ -99,14 +99,47 @@ def regions(rgb: np.ndarray, conf: PlanesConfig) -> np.ndarray:
 
 
 def region_medians(values: np.ndarray, labels: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-    """(ids, medians): the labels > 0 present in ``labels`` (H, W) and the median of ``values`` (H, W)
-    over each."""
-    from scipy import ndimage
-
-    ids = np.unique(labels[labels > 0])
+    """(ids, medians): the labels > 0 present in ``labels`` (H, W) int and the median of ``values``
+    (H, W) over each, the mean of the two middle values for an even count: ``scipy.ndimage.median``'s
+    numbers. Its lexsort of every pixel, unlabelled ones included, took 1.0 s on a 2000×1504 map;
+    here one sort of the labelled pixels' (label, value) keys packed into uint64 (``_sort_keys``):
+    0.15 s for the same numbers (float32 or ≤ 16-bit integer values without NaN; others take scipy's
+    path)."""
+    inside = labels > 0
+    lab, val = labels[inside], values[inside]
+    counts = np.bincount(lab) if lab.size else np.zeros(1, np.int64)
+    ids = np.flatnonzero(counts)
     if not len(ids):
         return ids, np.zeros(0)
-    return ids, np.asarray(ndimage.median(values, labels, ids), np.float64)
+    exact = val.dtype == np.float32 or (np.issubdtype(val.dtype, np.integer) and val.dtype.itemsize <= 2)
+    if not exact or (val.dtype == np.float32 and np.isnan(val).any()):
+        from scipy import ndimage
+
+        return ids, np.asarray(ndimage.median(values, labels, ids), np.float64)
+    v = _sort_keys(lab, val.astype(np.float32))
+    n = counts[ids]
+    starts = np.cumsum(n) - n
+    lo, hi = v[starts + (n - 1) // 2], v[starts + n // 2]
+    if val.dtype != np.float32:  # scipy averages integers in float64 (exact here: ≤ 16 bits)
+        lo, hi = lo.astype(np.float64), hi.astype(np.float64)
+    return ids, np.asarray((lo + hi) / 2.0, np.float64)
+
+
+def _sort_keys(labels: np.ndarray, values: np.ndarray) -> np.ndarray:
+    """``values`` (N,) float32 (no NaN) ordered by ``labels`` (N,) ≥ 0, then by value: one sort of
+    uint64 keys, label in the high 32 bits, the value's bits in the low 32 made order-preserving
+    (negative floats inverted, positive ones with the sign bit set).
+
+    Example:
+        >>> _sort_keys(np.array([2, 1, 1, 2]), np.array([-1.5, 3.0, -0.5, 0.25], np.float32)).tolist()
+        [-0.5, 3.0, -1.5, 0.25]
+    """
+    bits = values.view(np.uint32)
+    key = np.where(bits & 0x80000000, ~bits, bits | 0x80000000).astype(np.uint64)
+    key |= labels.astype(np.uint64) << np.uint64(32)
+    key.sort()
+    low = (key & np.uint64(0xFFFFFFFF)).astype(np.uint32)
+    return np.where(low & 0x80000000, low & 0x7FFFFFFF, ~low).view(np.float32)
 
 
 def dim_regions_removed(labels: np.ndarray, brightest: np.ndarray, level: float) -> np.ndarray:

@@ -379,3 +379,33 @@ def test_step1_tests_only_the_regions_bands_and_fills_as_the_whole_view_does(bla
         assert (whole.support[~tested[i]] > 0).any()  # confirmed there, but never read
     shares = [m.mean() for m in tested.values()]
     assert 0.05 < np.mean(shares) < 0.95, shares
+
+
+def test_region_medians_are_scipys_numbers_on_every_path():
+    """The packed-key sort gives ``scipy.ndimage.median``'s medians bit for bit (odd and even counts,
+    ties, negative values, ≤ 16-bit integers), and other inputs take scipy's own path."""
+    from scipy import ndimage
+
+    from patchrecon.planes import region_medians
+
+    rng = np.random.default_rng(3)
+    labels = rng.integers(0, 40, (60, 80)).astype(np.int32)
+    labels[labels == 7] = 0  # a gap in the ids
+    labels[0, 0] = 41  # a one-pixel region
+    ids = np.unique(labels[labels > 0])
+    values = {
+        "float32": rng.normal(0, 3, labels.shape).astype(np.float32),
+        "ties": rng.integers(-3, 4, labels.shape).astype(np.float32),
+        "uint8": rng.integers(0, 256, labels.shape).astype(np.uint8),
+        "int16": rng.integers(-900, 900, labels.shape).astype(np.int16),
+        "float64": rng.normal(0, 3, labels.shape),
+    }
+    nan = values["float32"].copy()
+    nan[5, 5] = np.nan
+    values["nan"] = nan
+    for name, v in values.items():
+        got_ids, got = region_medians(v, labels)
+        assert np.array_equal(got_ids, ids), name
+        want = np.asarray(ndimage.median(v, labels, ids), np.float64)
+        assert np.array_equal(got, want, equal_nan=True), name
+    assert [len(x) for x in region_medians(values["float32"], np.zeros_like(labels))] == [0, 0]
