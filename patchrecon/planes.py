@@ -58,7 +58,7 @@ from .fusion.store import MapStore
 from .io.pfm import read_pfm
 from .log import logger
 from .scene import Scene
-from .utils import per_view, timed
+from .utils import brightest, per_view, timed
 from .workspace import Workspace, atomic_path, write_json_atomic
 
 SUPPORT_RADIUS = 3
@@ -542,7 +542,7 @@ def fill_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: Pla
         return ViewFill(depth.copy(), np.zeros(depth.shape, bool), np.zeros(depth.shape, np.int32),
                         np.zeros(depth.shape, np.float32), np.zeros(1, bool), {})
     rgb = store.colors(i).reshape(*depth.shape, 3)
-    labels = dim_regions_removed(regions(rgb, conf), rgb.max(axis=2), conf.min_brightness)
+    labels = dim_regions_removed(regions(rgb, conf), brightest(rgb), conf.min_brightness)
     blank, reach = region_masks(labels, conf, store.grey(i))
     # the support is read only on the regions (blank_only: the blank ones) and their bands: those are tested
     tested = region_bands(labels, blank if blank_only else np.ones(len(blank), bool))

@@ -39,6 +39,20 @@ def release_free_memory() -> bool:
     return True
 
 
+def brightest(rgb: np.ndarray) -> np.ndarray:
+    """(..., C) colours → (...) their brightest channel: ``rgb.max(axis=-1)``, the same values, as two
+    element-wise maxima for three channels (a reduction over a 3-long axis does not vectorise:
+    2000×1504×3 uint8 75 → 7 ms, float32 121 → 16 ms).
+
+    Example:
+        >>> brightest(np.array([[1, 5, 2], [9, 0, 3]], np.uint8)).tolist()
+        [5, 9]
+    """
+    if rgb.shape[-1] != 3:
+        return rgb.max(axis=-1)
+    return np.maximum(np.maximum(rgb[..., 0], rgb[..., 1]), rgb[..., 2])
+
+
 @contextmanager
 def timed() -> Iterator[dict]:
     """Context manager filling ``{"seconds": wall time, "peak_rss_mb": peak RSS}`` on exit."""

@@ -68,3 +68,14 @@ def test_workspace_markers_and_summary(tmp_path):
     ws.update_summary("sfm", {"registered": 3, "seconds": 1.5})
     assert ws.is_done("sfm") and ws.read_summary()["sfm"]["registered"] == 3
     assert ws.depth_path("x").name == "x.depth.pfm"
+
+
+def test_brightest_is_the_channel_maximum_on_every_layout():
+    from patchrecon.utils import brightest
+
+    rng = np.random.default_rng(5)
+    for shape in ((7, 9, 3), (63, 3), (4, 5, 4)):
+        for dtype in (np.uint8, np.float32):
+            rgb = (rng.random(shape) * 255).astype(dtype)
+            got = brightest(rgb)
+            assert got.dtype == rgb.dtype and np.array_equal(got, rgb.max(axis=-1)), (shape, dtype)

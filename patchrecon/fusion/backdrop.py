@@ -15,6 +15,7 @@ import cv2
 import numpy as np
 
 from ..evaluation.masks import project_pixels
+from ..utils import brightest
 from .merge import Cloud
 from .store import MapStore
 
@@ -24,7 +25,7 @@ SAMPLE_VIEWS = 24
 
 def dark_share(store: MapStore, i: int, level: float) -> float:
     """Share of view ``i``'s pixels whose brightest channel is at most ``level`` grey levels."""
-    return float((store.colors(i).max(axis=1) <= level).mean())
+    return float((brightest(store.colors(i)) <= level).mean())
 
 
 def detect(store: MapStore, views: list[int], level: float, share: float) -> tuple[bool, float]:
@@ -41,7 +42,7 @@ def backdrop_mask(store: MapStore, i: int, level: float, margin: int) -> np.ndar
     """(H, W) bool at the depth map's size: pixels at or below ``level`` whose whole
     (2·margin+1)² neighbourhood is too (the silhouette's edge, ``margin`` px wide, is not backdrop)."""
     h, w = store.depth(i).shape
-    dark = (store.colors(i).max(axis=1) <= level).reshape(h, w).astype(np.uint8)
+    dark = (brightest(store.colors(i)) <= level).reshape(h, w).astype(np.uint8)
     if margin > 0:
         dark = cv2.erode(dark, np.ones((2 * margin + 1, 2 * margin + 1), np.uint8))
     return dark > 0

@@ -12,6 +12,7 @@ import numpy as np
 from ..io.pfm import read_pfm
 from ..normals import normals_from_depth
 from ..scene import Scene, View
+from ..utils import brightest
 from ..workspace import Workspace
 
 
@@ -96,7 +97,7 @@ class MapStore:
         rgb = self.colors(i)
         if level <= 0:
             return np.ones(len(rgb), bool)
-        return rgb.max(axis=1) > level
+        return brightest(rgb) > level
 
     def normals(self, i: int) -> np.ndarray:
         """(H·W, 3) float32 world normals from the depth map, facing the camera; 0 where undefined."""
