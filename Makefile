@@ -22,7 +22,8 @@ sysdeps:
 	fi
 	@# tcmalloc, the allocator the patchrecon command preloads (patchrecon/launch.py; optional: without
 	@# it glibc's, with huge pages)
-	@if ! ldconfig -p 2>/dev/null | grep -q 'libtcmalloc_minimal.so.4'; then \
+	@# (looked for where the launcher looks: patchrecon.launch.find_tcmalloc, standard library only)
+	@if ! $(PYTHON) -c 'import sys; sys.path.insert(0, "."); from patchrecon.launch import find_tcmalloc; sys.exit(find_tcmalloc() is None)'; then \
 	  if [ "$$(id -u)" = "0" ] && command -v apt-get >/dev/null 2>&1; then \
 	    echo "installing libtcmalloc-minimal4 (the allocator the patchrecon command preloads)"; \
 	    (apt-get update -qq && DEBIAN_FRONTEND=noninteractive apt-get install -y -qq libtcmalloc-minimal4) >/dev/null \

@@ -635,7 +635,10 @@ class DepthConfig:
     eager) and saved nothing after. Since the compiled loop also samples the sources
     (``fasttaps.fast_sampled_variance``) it saves ~a quarter of a view at 1600×1200 and 2000×1504;
     templeSR's depth stage (13 views of 640×480, 4 Mpx, compile included) came out even: 50.4 / 35.3 s
-    compiled against 47.9 / 39.2 s eager (alternated), so the threshold stays."""
+    compiled against 47.9 / 39.2 s eager (alternated), so the threshold stays. Under tcmalloc
+    (``patchrecon.launch``), Inductor's disk cache warm, the same stage (network + planes pass, 2
+    alternated rounds) took 45.3 / 46.0 s compiled against 49.5 / 47.0 s eager: a small gain that a
+    cold cache (~13 s more, once) does not pay."""
     feature_cache_mb: float = 512.0
     """Memory (MiB) the depth stage keeps the views' 2D features in, for the next references that
     take them as sources (``models.mvsnet.FeatureCache``; 0: recompute them for every reference).

@@ -16,7 +16,7 @@ import math
 
 import torch
 
-from .fasttaps import fast_sampled_variance, fast_splat, variance_applies
+from .fasttaps import fast_sampled_variance, fast_splat
 from .warping import sample_taps, splat_taps
 
 FAST_SPLAT = [True]
@@ -63,7 +63,7 @@ class _Variance(torch.autograd.Function):
         D = taps[0][0].shape[0] // (B * h * W)
         shape = (B, D, h, W, C)
         r = ref.unsqueeze(1)
-        if not any(ctx.needs_input_grad) and variance_applies(B * D * h * W * C, ref.device):  # inference
+        if not any(ctx.needs_input_grad):  # inference: the compiled loop where it applies
             var = fast_sampled_variance(r, tables, taps, D, out_dtype)
             if var is not None:
                 return var
