@@ -189,6 +189,25 @@ def test_sfm_resume_skips_and_other_inputs_need_overwrite(scene, sfm_run, tmp_pa
         sfm.main(fast_conf(max_image_size=200), root / "images", out)
 
 
+def test_a_second_run_on_the_same_photos_gives_the_same_model(scene, sfm_run, tmp_path):
+    """Repeatable runs: images numbered by name (one photo per extraction call, not in the order the
+    threads finish) and the verification's RANSAC seeded; before, the ids and the inliers changed from
+    run to run and so did the points (templeSR 1237 / 1238)."""
+    root, _ = scene
+    out, _ = sfm_run
+    again = tmp_path / "again"
+    sfm.main(fast_conf(), root / "images", again)
+    with pycolmap.Database.open(out / ".sfm" / "database.db") as d:
+        ids = {im.name: im.image_id for im in d.read_all_images()}
+    assert [ids[n] for n in sorted(ids)] == sorted(ids.values())  # numbered in name order
+    a, b = read_model(Workspace(out).sparse), read_model(Workspace(again).sparse)
+    assert a.num_points3D() == b.num_points3D() > 100
+    xyz = [np.array(sorted(p.xyz.tolist() for p in r.points3D.values())) for r in (a, b)]
+    assert np.array_equal(xyz[0], xyz[1])
+    bins = [(Workspace(w).sparse / "points3D.bin").read_bytes() for w in (out, again)]
+    assert bins[0] == bins[1]
+
+
 def test_sequential_matcher_and_global_mapper(scene, tmp_path):
     root, views = scene
     sfm.main(fast_conf(matcher="sequential", sequential_overlap=3, mapper="global"), root / "images",

@@ -79,8 +79,12 @@ def first_octave(conf: SfMConfig, known: bool, longest_side: int) -> int:
 
 def extract(db: Path, photos: PhotoSet, conf: SfMConfig, progress: StageProgress,
             known: bool = False) -> None:
-    """SIFT features of every photo into ``db``, in chunks so the progress bar moves per image.
+    """SIFT features of every photo into ``db``, one photo per call, in name order.
 
+    pycolmap numbers the images (and their cameras) in the order its extraction threads finish, and
+    the matching and triangulation follow those numbers: with two photos per call the same photos gave
+    1672 or 1685 points (a synthetic scene of 30 views with known cameras), and a depth stage that
+    differed by 0.019 in F@2. One photo per call numbers them by name, so a run repeats itself.
     Photos already in the database (an interrupted run) are skipped by pycolmap itself.
     """
     reader = pycolmap.ImageReaderOptions()
@@ -90,10 +94,9 @@ def extract(db: Path, photos: PhotoSet, conf: SfMConfig, progress: StageProgress
     if single and len(set(photos.sizes.values())) > 1:
         raise PatchreconError("--single-camera needs photos of one size; these have "
                               + ", ".join(f"{w}x{h}" for w, h in sorted(set(photos.sizes.values()))))
-    chunk = max(2, _threads(conf))
     with progress.task("extracting features", total=len(photos)) as advance:
-        for i in range(0, len(photos), chunk):
-            names = photos.names[i:i + chunk]
+        for name in photos.names:
+            names = [name]
             opts = extraction_options(conf, known, max(max(photos.sizes[n]) for n in names))
             pycolmap.extract_features(db, photos.root, image_names=names, camera_mode=mode,
                                       reader_options=reader, extraction_options=opts,
@@ -102,12 +105,6 @@ def extract(db: Path, photos: PhotoSet, conf: SfMConfig, progress: StageProgress
                 reader.existing_camera_id = _first_camera_id(db)
             advance(len(names))
     _check_extracted(db, photos)
-
-
-def _threads(conf: SfMConfig) -> int:
-    import os
-
-    return conf.num_threads if conf.num_threads > 0 else (os.cpu_count() or 1)
 
 
 def _first_camera_id(db: Path) -> int:
@@ -142,18 +139,29 @@ def choose_matcher(conf: SfMConfig, num_images: int, num_gps: int) -> str:
 def _sequential(db: Path, mopts, conf: SfMConfig) -> None:
     pairing = pycolmap.SequentialPairingOptions()
     pairing.overlap = conf.sequential_overlap
-    pycolmap.match_sequential(db, matching_options=mopts, pairing_options=pairing, device=pycolmap.Device.cpu)
+    pycolmap.match_sequential(db, matching_options=mopts, pairing_options=pairing,
+                              verification_options=verification_options(conf), device=pycolmap.Device.cpu)
 
 
 def _exhaustive(db: Path, mopts, conf: SfMConfig) -> None:
-    pycolmap.match_exhaustive(db, matching_options=mopts, device=pycolmap.Device.cpu)
+    pycolmap.match_exhaustive(db, matching_options=mopts, verification_options=verification_options(conf),
+                              device=pycolmap.Device.cpu)
 
 
 def _spatial(db: Path, mopts, conf: SfMConfig) -> None:
-    pycolmap.match_spatial(db, matching_options=mopts, device=pycolmap.Device.cpu)
+    pycolmap.match_spatial(db, matching_options=mopts, verification_options=verification_options(conf),
+                           device=pycolmap.Device.cpu)
 
 
 MATCHERS = {"exhaustive": _exhaustive, "sequential": _sequential, "spatial": _spatial}
+
+
+def verification_options(conf: SfMConfig) -> pycolmap.TwoViewGeometryOptions:
+    """The two-view verification of the matches, its RANSAC seeded with ``conf.seed``: unseeded (pycolmap's
+    -1), two runs of templeSR's photos kept different inliers and registered 1237 or 1238 points."""
+    opts = pycolmap.TwoViewGeometryOptions()
+    opts.ransac.random_seed = conf.seed
+    return opts
 
 
 def _matching_options(conf: SfMConfig, guided: bool) -> pycolmap.FeatureMatchingOptions:
@@ -203,14 +211,15 @@ def match_pairs(db: Path, pairs: list[tuple[str, str]], conf: SfMConfig, progres
     popts.match_list_path = pairs_file
     with progress.task(f"matching features ({label})"):
         pycolmap.match_image_pairs(db, matching_options=_matching_options(conf, guided),
-                                   pairing_options=popts, device=pycolmap.Device.cpu)
+                                   pairing_options=popts, verification_options=verification_options(conf),
+                                   device=pycolmap.Device.cpu)
 
 
 # -- mapping ----------------------------------------------------------------------------------------
 def _incremental(db: Path, photos: PhotoSet, out_dir: Path, conf: SfMConfig,
                  progress: StageProgress) -> dict:
     opts = pycolmap.IncrementalPipelineOptions()
-    opts.num_threads = conf.num_threads
+    opts.num_threads = 1  # (repeatable: with 2 threads the same matches gave one of two models)
     opts.random_seed = conf.seed
     opts.image_names = photos.names
     with progress.task("registering images (incremental)", total=len(photos)) as advance:
