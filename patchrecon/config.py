@@ -266,8 +266,10 @@ class SelfSupConfig:
     """Adaptation steps on the scene's own views (in `run` with ``auto_size``: sized to the scene
     unless set to another value)."""
     max_minutes: float = 12.0
-    """Time budget; adaptation stops at whichever of steps / minutes comes first (in `run` with
-    ``auto_size``: ``budget_share`` of the estimated depth + fusion time unless set)."""
+    """Time budget; adaptation stops at whichever of steps / minutes comes first. The minutes start at
+    the first step (the start weights' validation and the loss before are not in them). In `run` with
+    ``auto_size``: ``budget_share`` of the estimated depth + fusion time less the estimated checks and
+    labelling passes, unless set (then the checks and passes come out of the minutes given)."""
     lr: float = 2e-4
     """Adam learning rate for adaptation."""
     height: int = 256
@@ -315,6 +317,10 @@ class SelfSupConfig:
     while 80 photometric steps with the same checks gave −0.0007 / 0 / −0.0018; seed 991 −0.0005 /
     −0.0016 / −0.0005 (kept on 2 presets), training seed 1 ±0 (kept on none): no gain on the report
     seed, so 'start' stays."""
+    update: str = "weights"
+    """What a step changes: 'weights' (Adam on the objective) or 'statistics' (the forward pass alone, in
+    training mode: only the batch norms' running statistics move to the scene, as AdaBN, Li et al. 2016;
+    about a third of a step's time)."""
     wise_share: float = 0.0
     """At the end of each round, before its check, the weights become this share of the start weights
     plus the rest of the round's (WiSE-FT, Wortsman et al. 2022, as the shipped checkpoint's rounds
@@ -349,9 +355,14 @@ class SelfSupConfig:
     explicit ``steps`` or ``max_minutes`` (or ``height``/``width``) is kept as given."""
     budget_share: float = 1 / 3
     """With ``auto_size``: adaptation time ≤ this share of the estimated rest of `run` (depth + fusion)."""
-    min_steps: int = 20
+    min_steps: int = 40
     """With ``auto_size``: fewer steps fit in the budget → no adaptation (one line says so; summary.json
-    records why). The measured gains (see ``pseudo_rounds``) took 40 steps."""
+    records why). The measured gains (model card, held-out 8-view scenes) took 40 steps. Fewer did not
+    pay (stop 39, 20 until then): three held-out synthetic scenes of 30 views 640×480 (seeds 996, 997),
+    each a default `run` given the budget's 15–19 steps of 160×128 against the same workspace without
+    adaptation, F@2 / depth within 1 %: rich 0.9084 → 0.9129 / 0.8143 → 0.8124 (kept), facade_weak
+    0.6240 → 0.6213 / 0.5934 → 0.5941 (kept), hard discarded by its check (38.2 → 12.2 % of the pixels
+    confirmed): no gain, for 68–71 s against 118–180 s of depth + fusion."""
     validate: bool = True
     """Every ``val_every`` steps (by default once, after the last step), the share of the pixels of
     ``val_views`` views that ``val_min_views`` sources confirm after the depth stage

@@ -178,10 +178,13 @@ def _selfsupervise(conf: PipelineConfig, images: Path, ws: Workspace, opts: RunO
 
         plan = plan_for(conf, ws)
         if not plan.skip:
-            why = (f"depth + fusion estimated at {plan.rest_s:.0f} s" if plan.rest_s > 0
-                   else "selfsup.steps set")
-            logger.info(f"adaptation sized to the scene: ≤ {plan.steps} steps of {plan.width}x{plan.height}, "
-                        f"≤ {plan.budget_s:.0f} s ({why}), validated after {plan.val_every} steps")
+            steps_s, fixed_s = 60 * plan.max_minutes, plan.budget_s - 60 * plan.max_minutes
+            share = plan.budget_s / plan.rest_s if plan.rest_s > 0 else 0.0
+            when = (f"≤ {steps_s:.0f} s + ~{fixed_s:.0f} s of validation (≤ {plan.budget_s:.0f} s: "
+                    f"{share:.2g} of the depth + fusion estimated at {plan.rest_s:.0f} s)"
+                    if plan.rest_s > 0 else f"≤ {steps_s:.0f} s (selfsup.steps set)")
+            logger.info(f"adaptation sized to the scene: ≤ {plan.steps} steps of {plan.width}x{plan.height} "
+                        f"in {when}, validated after {plan.val_every} steps")
     selfsup.main(conf, ws.root, overwrite=opts.overwrite, executor=opts.executor or conf.executor, plan=plan)
 
 

@@ -41,6 +41,7 @@ without adapting.
 from __future__ import annotations
 
 import shutil
+import time
 from dataclasses import asdict, dataclass, replace
 from functools import partial as bind
 from pathlib import Path
@@ -235,6 +236,29 @@ def _group_step(t: Trainer, group: Group, batch: dict) -> dict[str, float]:
     return {k: float(v) for k, v in terms.items()}
 
 
+def _sweep_kernels(conf: PipelineConfig, ws: Workspace) -> bool:
+    """The depth stage's choice of compiled sweep kernels for this scene, applied to the adaptation's
+    inference passes too (the loss before and after, the checks): otherwise the loss before compiled
+    them on 160×128 crops, ~17 s of a 30-view scene's adaptation, where its depth stage stays eager."""
+    from . import depth as dp
+    from .scene import Scene
+
+    views = Scene.from_json(ws.scene_json).views
+    return dp.use_compiled_kernels(conf.model, conf.depth, [dp.depth_size(v, conf.depth.max_image_size)
+                                                            for v in views])
+
+
+def _statistics_step(t: Trainer, group: Group, batch: dict) -> dict[str, float]:
+    """``selfsup.update`` 'statistics': the network's forward pass in training mode without gradients,
+    so its batch norms' running statistics move to the scene's crops and no weight changes (in a
+    data-parallel group the statistics are averaged over the ranks)."""
+    t.train_mode()
+    with torch.no_grad():
+        _, terms = t.loss(batch)
+    group.average_buffers(t.model)
+    return {k: float(v) for k, v in terms.items()}
+
+
 class _Adaptation:
     """The state of one adaptation: trainer, data, budget, log, progress checkpoints."""
 
@@ -246,9 +270,14 @@ class _Adaptation:
             raise PatchreconError(f"selfsup.wise_share must lie in [0, 1], got {sc.wise_share}")
         self.scene = read_workspace(ws.root)
         self.t, start = _trainer(conf, ws)
+        _sweep_kernels(conf, ws)
         self.source, self.digest = start.source, start.digest
         self.start_state = _copy_state(self.t.model)
-        if group.size > 1:
+        if sc.update not in ("weights", "statistics"):
+            raise PatchreconError(f"selfsup.update must be 'weights' or 'statistics', got '{sc.update}'")
+        if sc.update == "statistics":
+            self.t.step = bind(_statistics_step, self.t, group)
+        elif group.size > 1:
             self.t.step = bind(_group_step, self.t, group)
         self.args = (tc.num_sources, sc.height, sc.width, sc.max_image_size, tc.seed)
         self.evalset = MVSDataset([self.scene], *self.args, random=False)
@@ -271,6 +300,7 @@ class _Adaptation:
             self._start_validation(ckpt)
         elif sc.validate:
             logger.info("validation runs only locally: adapting on the workers without it")
+        self.budget.t0 = time.perf_counter()  # the minutes are the steps' (and their checks'), not the setup
 
     def _start_validation(self, ckpt: dict | None) -> None:
         """The validation views and the early-stop state (the start weights' share, or the resumed)."""

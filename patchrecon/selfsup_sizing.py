@@ -8,17 +8,24 @@ kernel compilation and two views, as much as its whole depth stage), so it is no
 planned steps hardly depend on the machine anyway: the budget and a step both scale with the depth
 time, only fusion's share does not.
 
-Measured on this project's 2-core CPU (shared), weak synthetic scene of 8 views 320×240, shipped
-network, N1 = 5, 4 training sources:
+Measured with ``pipelines/bench_sizing.py`` (stop 39: 2-core AMD EPYC, AVX2, fp32, tcmalloc, 2 threads,
+shipped network, N1 = 5, 4 training sources; the depth stage's figures from each workspace's default
+`run`), per view of the depth stage:
 
-- depth of one view at 320×240: 2.0 s (bf16; the first call 2.9 s), 4.7 s fp32; the whole stage
-  14.3 s for the 8 views; fusion 1.8 s (``FUSE_S_PER_MPIX``);
-- one adaptation step: 7.8–8.0 s on 128×160 crops, 18–24 s on 224×320 (VGG term on or off alike),
-  i.e. ``STEP_COST`` ≈ 6 depth-inference pixel-views per training pixel-view.
+| scene | depth stage | planes pass | fusion | a check (4 views) | a step 160×128 / 320×256 |
+|---|---|---|---|---|---|
+| weak, 8 views 320×240 | 0.88 s | 0.61 s | 0.27 s | 3.9 s | 1.02 s / – (288×224: 3.5 s) |
+| templeSR, 13 views 640×480 | 2.72 s | 1.02 s | 0.46 s | 11.5 s | 1.09–1.14 s / 4.37 s |
+| rich, 30 views 640×480 | 1.96–2.17 s | 1.84 s | 0.80 s | 13.7 s | 1.16–1.30 s / 5.01 s |
 
-So on that scene the rest of `run` is ~16 s and a third of it buys no step at all: the adaptation
-is skipped, where the fixed 150 steps / 12 min of before spent 834 s (24 steps of 256×320) for depth
-within 1 % 0.2007 → 0.2055 (held-out seed 931).
+The constants below are their round middles (at 640×480 the estimated rest of `run` is within 10 % of
+the measured one on both scenes; at 320×240 it is 35 % short, where a view's fixed costs weigh more).
+Until this stop they dated from an older, slower depth stage on the AVX-512-bf16 machine (a depth view
+2.0 s at 320×240 in bf16, a 128×160 step 7.8 s): they put the rest of a templeSR run at 116 s and
+a check at 58 s (measured 55 s and 10 s), and a step at 6.4 s (1.1 s), so no scene adapted.
+Now the 30-view scene's budget buys ~16 steps (it bought 5), fewer than ``selfsup.min_steps`` (40:
+fewer did not pay there, see its docstring), so it is still skipped; a scene of 48 or more such views
+adapts. The 13- and 8-view ones get no step: their checks alone cost more than a third of the rest.
 """
 
 from __future__ import annotations
@@ -35,26 +42,31 @@ from .log import logger
 from .selfsup_validation import VAL_SOURCES
 from .workspace import Workspace
 
-DEPTH_S_PER_MPIX_VIEW = 5.2
-"""Depth-inference seconds per megapixel per view of the N1 group (2.0 s for 320×240, N1 = 5, bf16,
-shipped network; 0.65 s at 160×120)."""
-STEP_COST = 6.0
+DEPTH_S_PER_MPIX_VIEW = 1.6
+"""The depth stage's seconds (the network's pass: inputs, inference, maps written) per megapixel per
+view of the N1 group (measured: 1.77 templeSR and 1.41 for 30 views, both 640×480; 2.28 at 320×240)."""
+STEP_COST = 3.5
 """Seconds of one training pixel-view (2 groups × (1 + sources) views per step, forward + backward,
-fp32) per second of one depth-inference pixel-view (module docstring: 7.8 s / 128×160 step vs
-2.0 s / 320×240 depth view → 7.4; 18–24 s / 224×320 → 4.9–6.3)."""
-FUSE_S_PER_MPIX = 2.9
-"""Fusion seconds per megapixel of depth map (1.77 s for 8 maps of 320×240, 10 sources)."""
+fp32) per second of one pixel-view of the depth stage (measured: templeSR 2.8–3.2 over the five
+crops, 30 views 640×480 4.0–5.0, 320×240 2.2–2.4)."""
+FUSE_S_PER_MPIX = 2.0
+"""Fusion seconds per megapixel of depth map (measured: templeSR 1.48, 30 views 640×480 2.60, 8 views
+320×240 3.47)."""
 STEPS_PER_VIEW = 5
 """Planned steps per view (8 views → 40 steps: the steps of the measured gains in the model card)."""
 MAX_STEPS = 300
 CROPS = ((256, 320), (224, 288), (192, 256), (160, 224), (128, 160))
 """Crop (height, width) candidates, largest first; the first that fits the images and lets the
 planned steps fit the budget is taken (else the smallest)."""
-COMPLETED_VIEW = 1.8
-"""Seconds of a depth view with the planes pass and the refinement per second of the network's alone
-(a validation check, a completed pseudo-label). The demo's 12 views 480×360: 27.8 s of network depth
-and 20–22 s of planes pass with its refit (1.8; 11.4 s before the refit: 1.44); 8 views 320×240
-before the refit: 9.5–20 s with, 7.5–20 s without."""
+COMPLETED_VIEW = 1.6
+"""Seconds of a depth view with the planes pass (and refinement, refit) per second of the network's
+pass alone: a view of the rest of `run`, a completed pseudo-label (measured: templeSR 1.37, 30 views
+640×480 1.85, 8 views 320×240 1.70)."""
+CHECK_VIEW = 1.4
+"""Seconds of a validation check per view it holds (the completed depth of a view and its
+``VAL_SOURCES`` sources at N1 = 4, fusion's test of the first) per second of the depth stage's view,
+with the depth stage's choice of kernels (measured: templeSR 1.05, 30 views 640×480 1.74, 8 views
+320×240 1.12; with the compiled kernels, which those scenes' depth stages do not use: 0.93 and 1.37)."""
 CHECKS = 1
 """Validations over the planned steps when ``val_every`` is 0: one, after the last step (keep the
 adaptation or the start weights), since a check is a completed depth pass of its views."""
@@ -68,6 +80,7 @@ class Plan:
     height: int
     width: int
     max_minutes: float
+    """The steps' time (the adaptation's clock starts at its first step): the budget less the fixed passes."""
     val_every: int
     rest_s: float
     """Estimated seconds of depth + fusion."""
@@ -120,42 +133,48 @@ def adaptation_rounds(steps: int, pseudo_rounds: int, teacher: str = "start") ->
     return [(a, b, pseudo_rounds > 0 and not (first and r == 0)) for r, (a, b) in enumerate(bounds)]
 
 
+def rest_per_view(view_s: float, depth_px: int) -> float:
+    """Seconds of the rest of `run` per view: its depth (``view_s``), planes pass and fusion."""
+    return COMPLETED_VIEW * view_s + FUSE_S_PER_MPIX * depth_px / 1e6
+
+
 def crop_fits(image_hw: tuple[int, int], crop: tuple[int, int]) -> bool:
     return crop[0] <= image_hw[0] and crop[1] <= image_hw[1]
 
 
 def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, depth_px: int,
-                    n1: int = 5, sources: int = 4, share: float = 1 / 3, min_steps: int = 20,
+                    n1: int = 5, sources: int = 4, share: float = 1 / 3, min_steps: int = 40,
                     val_views: int = 0, label_passes: int = 0, rounds: int = 1,
                     crops: tuple[tuple[int, int], ...] = CROPS) -> Plan:
     """The rule: ``n_views`` views whose adaptation images are ``image_hw`` (h, w), one depth view
     of ``depth_px`` pixels with ``n1`` views taking ``view_s`` seconds.
 
-    rest = n_views · (view_s + FUSE_S_PER_MPIX · depth_px / 1e6); budget = share · rest; steps =
-    clip(STEPS_PER_VIEW · n_views, min_steps, MAX_STEPS) on the largest crop of ``crops`` inside the
-    images whose steps fit (step = STEP_COST · view_s · 2(1 + sources) · crop px / (n1 · depth_px)),
-    else the steps the smallest crop affords; fewer than ``min_steps`` → ``skip``. The budget first
-    pays the fixed passes: the validation's checks (start weights, the end of each of ``rounds``) of
-    ``val_views`` views and their sources, and ``label_passes`` pseudo-labelling passes over every
+    rest = n_views · (COMPLETED_VIEW · view_s + FUSE_S_PER_MPIX · depth_px / 1e6) (the network's pass,
+    the planes pass, fusion); budget = share · rest; steps = clip(STEPS_PER_VIEW · n_views, min_steps,
+    MAX_STEPS) on the largest crop of ``crops`` inside the images whose steps fit (step = STEP_COST ·
+    view_s · 2(1 + sources) · crop px / (n1 · depth_px)), else the steps the smallest crop affords;
+    fewer than ``min_steps`` → ``skip``. The budget first pays the fixed passes: the validation's
+    checks (start weights, the end of each of ``rounds``) of ``val_views`` views and their sources,
+    ``CHECK_VIEW`` · ``view_s`` a view held, and ``label_passes`` pseudo-labelling passes over every
     view, each a completed depth view (``COMPLETED_VIEW`` · ``view_s``). The plan's ``pseudo_rounds``
     is ``label_passes``.
 
     Example:
-        >>> p = size_adaptation(8, (240, 320), 2.0, 320 * 240)
+        >>> p = size_adaptation(8, (240, 320), 0.6, 320 * 240)
         >>> p.skip != "", round(p.rest_s, 1), round(p.budget_s, 1)
-        (True, 17.8, 5.9)
-        >>> p = size_adaptation(100, (480, 640), 8.0, 640 * 480)
+        (True, 8.9, 3.0)
+        >>> p = size_adaptation(100, (480, 640), 2.5, 640 * 480)
         >>> p.skip, p.steps, (p.height, p.width), p.val_every
-        ('', 46, (128, 160), 46)
-        >>> size_adaptation(100, (480, 640), 8.0, 640 * 480, val_views=1).steps  # two checks of 4 views
-        28
-        >>> size_adaptation(100, (480, 640), 8.0, 640 * 480, val_views=1, rounds=2).steps  # and a third
-        19
+        ('', 131, (128, 160), 131)
+        >>> size_adaptation(100, (480, 640), 2.5, 640 * 480, val_views=1).steps  # two checks of 4 views
+        107
+        >>> size_adaptation(100, (480, 640), 2.5, 640 * 480, val_views=1, rounds=2).steps  # and a third
+        95
     """
-    rest = n_views * (view_s + FUSE_S_PER_MPIX * depth_px / 1e6)
+    rest = n_views * rest_per_view(view_s, depth_px)
     budget = share * rest
     checked = min(n_views, val_views * (1 + VAL_SOURCES))
-    fixed = COMPLETED_VIEW * view_s * ((1 + max(rounds, 1)) * checked + label_passes * n_views)
+    fixed = view_s * (CHECK_VIEW * (1 + max(rounds, 1)) * checked + COMPLETED_VIEW * label_passes * n_views)
     want = min(MAX_STEPS, max(min_steps, STEPS_PER_VIEW * n_views))
     fitting = [c for c in crops if crop_fits(image_hw, c)] or [crops[-1]]
 
@@ -165,7 +184,7 @@ def size_adaptation(n_views: int, image_hw: tuple[int, int], view_s: float, dept
     left = max(budget - fixed, 0.0)
     crop = next((c for c in fitting if want * step_s(c) <= left), fitting[-1])
     steps = min(want, int(left // step_s(crop)))
-    plan = Plan(steps, crop[0], crop[1], budget / 60, check_every(steps), rest, budget, step_s(crop),
+    plan = Plan(steps, crop[0], crop[1], left / 60, check_every(steps), rest, budget, step_s(crop),
                 pseudo_rounds=label_passes)
     if steps < min_steps:
         passes = f" after ~{fixed:.0f} s of validation and labelling" if fixed > 0 else ""
@@ -234,7 +253,7 @@ def plan_for(conf: PipelineConfig, ws: Workspace, view_time=estimated_view_time)
     calibrate_s = time.perf_counter() - t0
     share = sc.budget_share
     if explicit(sc, "max_minutes"):  # the user's time: share of nothing, all of theirs
-        share = 60 * sc.max_minutes / max(n * (view_s + FUSE_S_PER_MPIX * px / 1e6), 1e-9)
+        share = 60 * sc.max_minutes / max(n * rest_per_view(view_s, px), 1e-9)
     crops = ((sc.height, sc.width),) if explicit(sc, "height", "width") else CROPS  # the user's crop
     size = bind(size_adaptation, n, hw, view_s, px, conf.depth.num_views, conf.train.num_sources, share,
                 sc.min_steps, sc.val_views, crops=crops)

@@ -89,6 +89,10 @@ class Validation:
                 logger.info(f"validation: skipping {e}")
         self.sources = {i: [s for s in ss if s in self.inputs] for i, ss in self.sources.items()
                         if i in self.inputs}
+        # the depth stage's choice for the scene: compile the sweeps' kernels only where its whole pass
+        # pays for it (else a check at 640×480 compiles what the stage avoids: ~10 s once)
+        self.compiled = dp.use_compiled_kernels(conf.model, dconf, [dp.depth_size(v, dconf.max_image_size)
+                                                                    for v in scene.views])
         self.guard = sc.val_sfm_guard
         self.last_sfm = float("nan")
         self._points: dict | None = None
@@ -105,9 +109,11 @@ class Validation:
     def __call__(self, model: torch.nn.Module, device: torch.device) -> float:
         """Share (0–1) of the validation views' pixels confirmed; the network is left in eval mode."""
         from . import depth as dp
+        from .models import fasttaps
         from .runtime import bf16_supported
 
         model.eval()
+        fasttaps.set_enabled(self.compiled)
         maps, bf16 = {}, self.bf16 and bf16_supported(device)
         for i, inp in self.inputs.items():
             d, c = dp.predict(model, inp, device, bf16)

@@ -306,6 +306,27 @@ def test_selfsupervise_lowers_the_loss_and_changes_the_weights(tmp_path: Path) -
     assert _weights_changed(path, start) > 1e-3
 
 
+def test_a_statistics_adaptation_moves_the_batch_norms_and_no_weight(tmp_path: Path) -> None:
+    """``selfsup.update`` 'statistics': forward passes in training mode; every batch norm's running
+    mean moves to the scene, every learned weight stays as it was; an unknown mode is one error."""
+    ws = make_plane_scene(tmp_path / "ws", n_views=4, sources=True)
+    start = _start(tmp_path / "start.pt")
+    conf = _adapt_conf(6, start)
+    conf.selfsup.update = "statistics"
+    path = selfsup.main(conf, ws)
+    a, b = (torch.load(p, weights_only=True)["model"] for p in (path, start))
+    means = [k for k in b if k.endswith("running_mean")]
+    learned = [k for k in b if b[k].is_floating_point() and not k.endswith(("running_mean", "running_var"))]
+    assert means and learned
+    assert all(float((a[k] - b[k]).abs().max()) > 1e-6 for k in means)  # every batch norm moved
+    assert max(float((a[k].float() - b[k].float()).abs().max()) for k in learned) == 0.0
+    with open(ws / "logs" / "selfsup_log.csv") as f:
+        assert len(f.readlines()) == 1 + 6  # six logged steps with their loss terms
+    conf.selfsup.update = "gradients"
+    with pytest.raises(PatchreconError, match="selfsup.update must be"):
+        selfsup.main(conf, ws, overwrite=True)
+
+
 def test_a_noop_trainer_fails_that_check(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from patchrecon.train import Trainer
 

@@ -27,29 +27,47 @@ torch.set_num_threads(1)
 
 
 def test_a_small_scene_is_skipped_and_a_large_one_gets_steps_within_its_budget() -> None:
-    small = sz.size_adaptation(8, (240, 320), 2.0, 320 * 240)  # the measured weak scene, this CPU
+    small = sz.size_adaptation(8, (240, 320), 0.88, 320 * 240)  # the measured weak scene, this CPU
     assert small.skip and "min_steps" in small.skip and small.steps < 20
-    assert small.rest_s == pytest.approx(8 * (2.0 + sz.FUSE_S_PER_MPIX * 0.0768))
+    per_view = sz.COMPLETED_VIEW * 0.88 + sz.FUSE_S_PER_MPIX * 0.0768  # depth, planes pass, fusion
+    assert small.rest_s == pytest.approx(8 * per_view)
     assert small.budget_s == pytest.approx(small.rest_s / 3)
-    large = sz.size_adaptation(400, (480, 640), 8.0, 640 * 480)
+    large = sz.size_adaptation(100, (480, 640), 2.5, 640 * 480)
     assert not large.skip and 20 <= large.steps <= sz.MAX_STEPS
     assert large.steps * large.step_s <= large.budget_s <= large.rest_s / 3 + 1e-9  # the cap
     assert large.max_minutes == pytest.approx(large.budget_s / 60)
     assert large.val_every == sz.check_every(large.steps) == large.steps  # one check, after the last step
-    checked = sz.size_adaptation(400, (480, 640), 8.0, 640 * 480, val_views=3)
-    labelled = sz.size_adaptation(400, (480, 640), 8.0, 640 * 480, val_views=3, label_passes=1)
-    fixed = sz.COMPLETED_VIEW * 8.0 * 2 * 3 * (1 + 3)  # two checks of 3 views + 3 sources each
+    checked = sz.size_adaptation(100, (480, 640), 2.5, 640 * 480, val_views=3)
+    labelled = sz.size_adaptation(100, (480, 640), 2.5, 640 * 480, val_views=3, label_passes=1)
+    fixed = sz.CHECK_VIEW * 2.5 * 2 * 3 * (1 + 3)  # two checks of 3 views + 3 sources each
     assert checked.steps * checked.step_s + fixed <= checked.budget_s and checked.steps < large.steps
-    assert labelled.skip and "validation and labelling" in labelled.skip  # a pass over 400 views
-    more = sz.size_adaptation(800, (480, 640), 8.0, 640 * 480)
+    assert checked.max_minutes == pytest.approx((checked.budget_s - fixed) / 60)  # the steps' minutes
+    assert checked.steps * checked.step_s + fixed + checked.step_s > checked.budget_s  # no step left out
+    assert labelled.skip and "validation and labelling" in labelled.skip  # a pass over 100 views
+    more = sz.size_adaptation(200, (480, 640), 2.5, 640 * 480)
     assert more.steps > large.steps  # more views: more budget, more steps
+
+
+def test_the_measured_scenes_get_the_plans_their_timings_afford() -> None:
+    """The figures of bench_sizing.py (module docstring): templeSR's 13 views 640×480 (2.72 s a depth
+    view) afford no step after their two checks; 30 views 640×480 (2.17 s) afford ~16 steps of the
+    smallest crop, fewer than min_steps (40), and the plan's time (steps + checks, as measured) stays
+    within a third of the measured rest of that run (144 s); 60 such views afford min_steps."""
+    temple = sz.size_adaptation(13, (478, 640), 2.72, 640 * 478, val_views=1)
+    assert temple.skip and temple.steps < 20
+    thirty = sz.size_adaptation(30, (480, 640), 2.17, 640 * 480, val_views=1)
+    assert thirty.skip and 10 <= thirty.steps < 40 and (thirty.height, thirty.width) == (128, 160)
+    measured = thirty.steps * 1.3 + 2 * 13.7  # a step and a check as timed on that scene
+    assert measured <= 144 / 3 * 1.15  # within the third, less the model's spread
+    sixty = sz.size_adaptation(60, (480, 640), 2.17, 640 * 480, val_views=1)
+    assert not sixty.skip and sixty.steps >= 40
 
 
 def test_steps_follow_the_views_and_the_crop_grows_with_the_budget_but_stays_inside_the_images() -> None:
     rich = sz.size_adaptation(10, (480, 640), 1.0, 640 * 480, share=100.0)  # budget to spare
     assert not rich.skip and rich.steps == 10 * sz.STEPS_PER_VIEW and (rich.height, rich.width) == (256, 320)
     few = sz.size_adaptation(2, (480, 640), 1.0, 640 * 480, share=100.0)
-    assert few.steps == 20  # min_steps
+    assert few.steps == 40  # min_steps
     many = sz.size_adaptation(1000, (480, 640), 1.0, 640 * 480, share=100.0)
     assert many.steps == sz.MAX_STEPS
     small_images = sz.size_adaptation(10, (200, 300), 1.0, 300 * 200, share=100.0)
@@ -80,7 +98,7 @@ def test_plan_for_sizes_only_what_the_user_left_at_its_default(tmp_path: Path) -
     assert px == 64 * 80 and view_s == pytest.approx(sz.DEPTH_S_PER_MPIX_VIEW * 64 * 80 / 1e6 * 5)
     conf.selfsup.max_minutes = 30.0  # explicit time: the budget is the user's
     plan = sz.plan_for(conf, ws, _timer(calls))
-    assert plan.budget_s == pytest.approx(1800) and not plan.skip and plan.steps == 20
+    assert plan.budget_s == pytest.approx(1800) and not plan.skip and plan.steps == 40
     conf.selfsup.steps, calls[:] = 7, []  # explicit steps: kept, no timing, no skip
     conf.selfsup.height, conf.selfsup.width = 64, 96
     plan = sz.plan_for(conf, ws, _timer(calls))
@@ -93,13 +111,13 @@ def test_plan_for_sizes_only_what_the_user_left_at_its_default(tmp_path: Path) -
 def test_an_explicit_crop_is_the_crop_the_steps_are_sized_for(tmp_path: Path) -> None:
     ws = Workspace(make_plane_scene(tmp_path / "ws", n_views=4, width=320, height=256))
     conf = PipelineConfig()
-    conf.selfsup.max_minutes = 1.0
+    conf.selfsup.max_minutes = 0.95  # 57 s: two checks (11.2 s) + 40 steps of 192×256 (1.12 s), not of 224×288
     chosen = sz.plan_for(conf, ws, lambda c, w: (1.0, 640 * 480))
-    assert not chosen.skip and chosen.steps == 20 and (chosen.height, chosen.width) == (192, 256)
-    conf.selfsup.height, conf.selfsup.width = 224, 288  # 20 of its steps (2.5 s) overrun the budget
+    assert not chosen.skip and chosen.steps == 40 and (chosen.height, chosen.width) == (192, 256)
+    conf.selfsup.height, conf.selfsup.width = 224, 288  # 40 of its steps (1.47 s) overrun the budget
     mine = sz.plan_for(conf, ws, lambda c, w: (1.0, 640 * 480))
     assert (mine.height, mine.width) == (224, 288) and mine.step_s > chosen.step_s
-    assert mine.steps == 18 and mine.skip and mine.steps * mine.step_s <= mine.budget_s
+    assert mine.steps == 31 and mine.skip and mine.steps * mine.step_s <= mine.budget_s
 
 
 def test_the_demo_leaves_its_adaptation_to_the_sizing_which_skips_it_on_its_scene(tmp_path: Path) -> None:
@@ -230,6 +248,29 @@ def test_a_first_check_without_gain_discards_the_adaptation(tmp_path, monkeypatc
     assert "beat the start weights' 50.00%" in s["discarded"], s
     ckpt = torch.load(path, weights_only=True)
     assert ckpt["discarded"] == s["discarded"] and _weights_changed(path, start) == 0.0
+
+
+def test_the_minutes_are_the_steps_a_slow_start_check_does_not_eat_them(tmp_path, monkeypatch) -> None:
+    """The time budget starts at the first step: a start weights' check that takes longer than the
+    whole budget (0.5 s against 0.3 s) leaves the steps their time; before, the adaptation ended with
+    0 steps (a 30-view scene: 52 s of setup and check against a 45 s plan)."""
+    import time
+
+    ws = make_plane_scene(tmp_path / "ws", n_views=3, sources=True)
+    start = _start(tmp_path / "start.pt")
+    scores = iter([0.2, 0.9])
+
+    def slow_first(self, model, device):
+        score = next(scores)
+        if score == 0.2:
+            time.sleep(0.5)
+        return score
+    monkeypatch.setattr(Validation, "__call__", slow_first)
+    conf = _val_conf(3, 0, start)
+    conf.selfsup.max_minutes = 0.005  # 0.3 s
+    selfsup.main(conf, ws)
+    s = json.loads((ws / "summary.json").read_text())["selfsupervise"]
+    assert s["steps"] >= 1 and [v[1] for v in s["validation"]] == [0.2, 0.9], s
 
 
 def test_the_confirmed_share_is_high_for_the_true_depth_and_low_for_a_wrong_one(tmp_path) -> None:

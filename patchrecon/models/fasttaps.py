@@ -28,7 +28,7 @@ SPLAT_MIN_ELEMENTS = 1 << 21
 """Table gradients of fewer elements (samples × channels) stay eager (tests, tiny crops). Compiling the
 splat adds 3–5 s to a process's first step with Inductor's disk cache warm (13 s cold) and saves
 ~0.3 s a step already on 160×128 crops (2.0 → 1.7 s, 2 threads): it pays back after ~15 steps, and
-an adaptation runs at least ``selfsup.min_steps`` = 20."""
+an adaptation in `run` runs at least ``selfsup.min_steps`` = 40."""
 
 _STATE: dict = {"enabled": True, "failed": False, "fn": None, "svar": None, "splat": None}
 """``enabled``: the sweeps' kernels (the depth stage switches them per run); ``failed``: a compile failed in
