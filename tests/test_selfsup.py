@@ -327,6 +327,20 @@ def test_a_statistics_adaptation_moves_the_batch_norms_and_no_weight(tmp_path: P
         selfsup.main(conf, ws, overwrite=True)
 
 
+def test_the_adaptation_sweeps_with_the_depth_stage_s_choice_of_kernels(tmp_path: Path) -> None:
+    """A small scene's depth stage sweeps eagerly (``depth.compile_min_pixels``); its adaptation's
+    inference passes (the loss before, the checks) must not compile the kernels either: on a 30-view
+    scene the loss before spent 17 s compiling them."""
+    from patchrecon.models import fasttaps
+
+    ws = make_plane_scene(tmp_path / "ws", n_views=4, sources=True)
+    conf = _adapt_conf(2, _start(tmp_path / "start.pt"))
+    assert conf.model.compile_taps
+    fasttaps.set_enabled(True)
+    selfsup.main(conf, ws)
+    assert not fasttaps._STATE["enabled"]
+
+
 def test_a_noop_trainer_fails_that_check(tmp_path: Path, monkeypatch: pytest.MonkeyPatch) -> None:
     from patchrecon.train import Trainer
 
