@@ -354,6 +354,13 @@ def use_compiled_kernels(model_conf: ModelConfig, conf: DepthConfig, sizes: list
     return on
 
 
+def scene_uses_compiled_kernels(model_conf: ModelConfig, conf: DepthConfig, views: list) -> bool:
+    """``use_compiled_kernels`` for the maps of every view of a scene at ``conf.max_image_size``: the
+    choice the depth stage makes for the whole scene, which its other inference passes (pseudo-labels,
+    the adaptation's loss and checks) take too, so none compiles what the stage would not."""
+    return use_compiled_kernels(model_conf, conf, [depth_size(v, conf.max_image_size) for v in views])
+
+
 def drop_out_of_range(depth: np.ndarray, conf: np.ndarray, rng: tuple,
                       keep: bool = False) -> int:
     """Zero (in place) depths (and their confidences) outside the view's range ``rng`` (near, far):

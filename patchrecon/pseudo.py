@@ -76,7 +76,7 @@ def depth_pass(conf: PipelineConfig, ws: Workspace, scene: Scene, model: torch.n
 
     dconf = dataclasses.replace(conf.depth, max_image_size=conf.selfsup.max_image_size)
     maps, fallback, done = LabelMaps(ws.root), dp.scene_range(scene), []
-    dp.use_compiled_kernels(conf.model, dconf, [dp.depth_size(v, dconf.max_image_size) for v in scene.views])
+    dp.scene_uses_compiled_kernels(conf.model, dconf, scene.views)
     model.eval()
     for i, view in enumerate(scene.views):
         try:

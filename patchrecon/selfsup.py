@@ -237,15 +237,13 @@ def _group_step(t: Trainer, group: Group, batch: dict) -> dict[str, float]:
 
 
 def _sweep_kernels(conf: PipelineConfig, ws: Workspace) -> bool:
-    """The depth stage's choice of compiled sweep kernels for this scene, applied to the adaptation's
-    inference passes too (the loss before and after, the checks): otherwise the loss before compiled
-    them on 160×128 crops, ~17 s of a 30-view scene's adaptation, where its depth stage stays eager."""
-    from . import depth as dp
+    """The depth stage's choice of compiled sweep kernels for this scene, for the adaptation's inference
+    passes too (the loss before and after): otherwise the loss before compiled them on 160×128 crops,
+    ~17 s of a 30-view scene's adaptation, where its depth stage stays eager."""
+    from .depth import scene_uses_compiled_kernels
     from .scene import Scene
 
-    views = Scene.from_json(ws.scene_json).views
-    return dp.use_compiled_kernels(conf.model, conf.depth, [dp.depth_size(v, conf.depth.max_image_size)
-                                                            for v in views])
+    return scene_uses_compiled_kernels(conf.model, conf.depth, Scene.from_json(ws.scene_json).views)
 
 
 def _statistics_step(t: Trainer, group: Group, batch: dict) -> dict[str, float]:

@@ -89,10 +89,8 @@ class Validation:
                 logger.info(f"validation: skipping {e}")
         self.sources = {i: [s for s in ss if s in self.inputs] for i, ss in self.sources.items()
                         if i in self.inputs}
-        # the depth stage's choice for the scene: compile the sweeps' kernels only where its whole pass
-        # pays for it (else a check at 640×480 compiles what the stage avoids: ~10 s once)
-        self.compiled = dp.use_compiled_kernels(conf.model, dconf, [dp.depth_size(v, dconf.max_image_size)
-                                                                    for v in scene.views])
+        # the depth stage's choice for the scene (else a check at 640×480 compiles what the stage avoids)
+        self.compiled = dp.scene_uses_compiled_kernels(conf.model, dconf, scene.views)
         self.guard = sc.val_sfm_guard
         self.last_sfm = float("nan")
         self._points: dict | None = None

@@ -1,18 +1,16 @@
 """Measure the constants of ``patchrecon.selfsup_sizing`` on a workspace, beside the module's values.
 
-The sizing rule estimates a scene's depth + fusion time and the cost of an adaptation step from a few
-constants (seconds per megapixel-view of depth inference, a training step's cost per pixel-view relative
-to inference, a completed view's cost relative to the network's alone, fusion per megapixel). This
-script times each on a workspace that `run` (or `views` and `depth`) made:
+The sizing rule estimates a scene's depth + planes + fusion time and the cost of an adaptation from a few
+constants. This script measures each on a workspace that a default `run` made:
 
-- the depth of view 0 as the depth stage runs it (``time_depth_view``: the second of two calls), →
-  ``DEPTH_S_PER_MPIX_VIEW``;
+- the depth stage's seconds a view (``summary.json``: its ``depth`` seconds over its views; without
+  them, the network's alone, ``time_depth_view``, the second of two calls) → ``DEPTH_S_PER_MPIX_VIEW``;
+- the planes pass over the depth stage (``summary.json``) → ``COMPLETED_VIEW``;
 - a validation check (``selfsup_validation.Validation``: the completed depth of a view and its sources,
-  then fusion's test) with the start weights, → ``COMPLETED_VIEW`` as the rule uses it (check seconds
-  per view held / the view's network seconds);
-- adaptation steps at each crop of ``CROPS`` that fits (after one warm-up step), → ``STEP_COST``;
-- fusion, from the workspace's ``summary.json`` (its ``fuse`` seconds over its maps' megapixels), →
-  ``FUSE_S_PER_MPIX``.
+  fusion's test; the depth stage's choice of kernels) with the start weights, per view it holds and
+  per second of a depth view → ``CHECK_VIEW``;
+- adaptation steps at each crop of ``CROPS`` that fits (after one warm-up step) → ``STEP_COST``;
+- fusion's seconds over its maps' megapixels (``summary.json``) → ``FUSE_S_PER_MPIX``.
 
 Then it prints the plan ``size_adaptation`` makes with the module's constants and with the measured ones.
 Each figure is the median of ``--repeats`` timings; nothing else should run beside it.
@@ -82,12 +80,7 @@ def step_seconds(conf, ws: Workspace, crop: tuple[int, int], steps: int) -> floa
 def stage_seconds(ws: Workspace) -> dict[str, float]:
     """The seconds per view of the depth stage's network pass, its planes pass and fusion, from the
     workspace's ``summary.json`` (empty without one)."""
-    import json
-
-    path = ws.root / "summary.json"
-    if not path.exists():
-        return {}
-    s = json.loads(path.read_text())
+    s = ws.read_summary()
     views = s.get("depth", {}).get("computed", 0)
     out = {k: s[k]["seconds"] / views for k in ("depth", "planes") if views and "seconds" in s.get(k, {})}
     fused = s.get("fuse", {}).get("views_fused", 0)

@@ -96,14 +96,13 @@ def extract(db: Path, photos: PhotoSet, conf: SfMConfig, progress: StageProgress
                               + ", ".join(f"{w}x{h}" for w, h in sorted(set(photos.sizes.values()))))
     with progress.task("extracting features", total=len(photos)) as advance:
         for name in photos.names:
-            names = [name]
-            opts = extraction_options(conf, known, max(max(photos.sizes[n]) for n in names))
-            pycolmap.extract_features(db, photos.root, image_names=names, camera_mode=mode,
+            opts = extraction_options(conf, known, max(photos.sizes[name]))
+            pycolmap.extract_features(db, photos.root, image_names=[name], camera_mode=mode,
                                       reader_options=reader, extraction_options=opts,
                                       device=pycolmap.Device.cpu)
             if single and reader.existing_camera_id < 0:
                 reader.existing_camera_id = _first_camera_id(db)
-            advance(len(names))
+            advance(1)
     _check_extracted(db, photos)
 
 
