@@ -249,8 +249,68 @@ def test_interrupted_run_resumes_from_its_database(scene, sfm_run, tmp_path):
     sfm.main(fast_conf(), root / "images", out)
     assert ws.is_done("sfm") and read_model(ws.sparse).num_reg_images() == 8
     assert db.stat().st_ino == inode  # the database was kept, not rebuilt
+    assert not (out / ".sfm" / "extracted.db").exists()
+
+
+def test_an_extraction_interrupted_resumes_from_its_staging_database(scene, sfm_run, tmp_path):
+    """Killed while extracting: database.db does not exist yet (it is renamed into place complete),
+    the staging database holds some photos; the next try extracts only the others and numbers all of
+    them by name, giving the same model as an uninterrupted run."""
+    root, _ = scene
+    out = tmp_path / "ws"
+    shutil.copytree(sfm_run[0], out)
+    ws = Workspace(out)
+    ws.clear_done("sfm")
+    for path in (ws.sparse, ws.images):
+        shutil.rmtree(path)
+    scratch = out / ".sfm"
+    (scratch / "database.db").unlink()
+    names = sorted(p.name for p in (root / "images").glob("*.png"))
+    pycolmap.extract_features(scratch / "extracted.db", root / "images", image_names=names[5:2:-1],
+                              device=pycolmap.Device.cpu)  # three photos, out of order
+    sfm.main(fast_conf(), root / "images", out)
     logs = sorted(ws.logs.glob("pycolmap.*"), key=lambda p: p.stat().st_mtime)
-    assert "already extracted" in logs[-1].read_text()
+    assert logs[-1].read_text().count("already extracted") == 3
+    with pycolmap.Database.open(scratch / "database.db") as d:
+        assert [im.name for im in sorted(d.read_all_images(), key=lambda im: im.image_id)] == names
+    assert not (scratch / "extracted.db").exists()
+    uninterrupted = Workspace(sfm_run[0]).sparse / "points3D.bin"
+    assert (ws.sparse / "points3D.bin").read_bytes() == uninterrupted.read_bytes()
+
+
+def test_the_name_order_copy_carries_cameras_keypoints_and_pose_priors(scene, tmp_path):
+    from patchrecon.sfm.steps import copy_in_name_order
+
+    root, _ = scene
+    names = sorted(p.name for p in (root / "images").glob("*.png"))[:3]
+    src, dst = tmp_path / "src.db", tmp_path / "dst.db"
+    for name in reversed(names):  # numbered against the names: c → 1, b → 2, a → 3
+        pycolmap.extract_features(src, root / "images", image_names=[name], device=pycolmap.Device.cpu)
+    with pycolmap.Database.open(src) as s:
+        last = s.read_image_with_name(names[-1])
+        prior = pycolmap.PosePrior()
+        prior.position = np.array([1.0, 2.0, 3.0])
+        prior.coordinate_system = pycolmap.PosePriorCoordinateSystem.WGS84
+        prior.corr_data_id = pycolmap.data_t(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, last.camera_id),
+                                             last.image_id)
+        s.write_pose_prior(prior)
+        before = {im.name: (s.read_keypoints(im.image_id), s.read_descriptors(im.image_id).data,
+                            s.read_camera(im.camera_id).params) for im in s.read_all_images()}
+        assert last.image_id == 1
+    copy_in_name_order(src, dst)
+    with pycolmap.Database.open(dst) as d:
+        images = sorted(d.read_all_images(), key=lambda im: im.image_id)
+        numbers = [(im.name, im.image_id, im.camera_id) for im in images]
+        assert numbers == [(n, i, i) for i, n in enumerate(names, 1)]
+        for im in images:
+            keypoints, descriptors, params = before[im.name]
+            assert np.array_equal(d.read_keypoints(im.image_id), keypoints)
+            assert np.array_equal(d.read_descriptors(im.image_id).data, descriptors)
+            assert np.allclose(d.read_camera(im.camera_id).params, params)
+        frames = d.read_all_frames()
+        assert sorted(f.data_ids.pop().id for f in frames) == [1, 2, 3] and d.num_rigs() == 3
+        (copied,) = d.read_all_pose_priors()
+        assert copied.corr_data_id.id == 3 and np.allclose(copied.position, [1, 2, 3])
 
 
 def test_sfm_reuses_sparse_model(scene, sfm_run, tmp_path):

@@ -79,36 +79,77 @@ def first_octave(conf: SfMConfig, known: bool, longest_side: int) -> int:
 
 def extract(db: Path, photos: PhotoSet, conf: SfMConfig, progress: StageProgress,
             known: bool = False) -> None:
-    """SIFT features of every photo into ``db``, one photo per call, in name order.
+    """SIFT features of every photo into ``db``, numbered in name order.
 
     pycolmap numbers the images (and their cameras) in the order its extraction threads finish, and
     the matching and triangulation follow those numbers: with two photos per call the same photos gave
     1672 or 1685 points (a synthetic scene of 30 views with known cameras), and a depth stage that
-    differed by 0.019 in F@2. One photo per call numbers them by name, so a run repeats itself.
-    Photos already in the database (an interrupted run) are skipped by pycolmap itself.
+    differed by 0.019 in F@2. So the photos are extracted together (all threads, one call per first
+    octave) into a staging database, which is then copied into ``db`` in name order and renamed into
+    place: ``db`` exists only complete. An interrupted extraction resumes from the staging database
+    (pycolmap skips the photos already in it); a complete ``db`` is kept as it is.
     """
-    reader = pycolmap.ImageReaderOptions()
-    reader.camera_model = conf.camera_model
+    if db.exists():
+        logger.info(f"features: {db.name} is complete from an earlier try of this run, kept")
+        return
+    staging = db.with_name("extracted.db")
     single = conf.single_camera and not known
-    mode = pycolmap.CameraMode.SINGLE if single else pycolmap.CameraMode.PER_IMAGE
     if single and len(set(photos.sizes.values())) > 1:
         raise PatchreconError("--single-camera needs photos of one size; these have "
                               + ", ".join(f"{w}x{h}" for w, h in sorted(set(photos.sizes.values()))))
+    reader = pycolmap.ImageReaderOptions()
+    reader.camera_model = conf.camera_model
+    mode = pycolmap.CameraMode.SINGLE if single else pycolmap.CameraMode.PER_IMAGE
     with progress.task("extracting features", total=len(photos)) as advance:
-        for name in photos.names:
-            opts = extraction_options(conf, known, max(photos.sizes[name]))
-            pycolmap.extract_features(db, photos.root, image_names=[name], camera_mode=mode,
+        for names in _by_first_octave(photos, conf, known):
+            opts = extraction_options(conf, known, max(photos.sizes[names[0]]))
+            pycolmap.extract_features(staging, photos.root, image_names=names, camera_mode=mode,
                                       reader_options=reader, extraction_options=opts,
                                       device=pycolmap.Device.cpu)
-            if single and reader.existing_camera_id < 0:
-                reader.existing_camera_id = _first_camera_id(db)
-            advance(1)
+            advance(len(names))
+    part = db.with_name(db.name + ".part")
+    part.unlink(missing_ok=True)
+    copy_in_name_order(staging, part)
+    part.replace(db)
+    staging.unlink()
     _check_extracted(db, photos)
 
 
-def _first_camera_id(db: Path) -> int:
-    with pycolmap.Database.open(db) as d:
-        return int(min(c.camera_id for c in d.read_all_cameras()))
+def _by_first_octave(photos: PhotoSet, conf: SfMConfig, known: bool) -> list[list[str]]:
+    """The photos' names, in name order, grouped by the first octave their size gets (one call each)."""
+    groups: dict[int, list[str]] = {}
+    for name in photos.names:
+        groups.setdefault(first_octave(conf, known, max(photos.sizes[name])), []).append(name)
+    return list(groups.values())
+
+
+def copy_in_name_order(src: Path, dst: Path) -> None:
+    """Copy an extraction database ``src`` into a new ``dst``: images numbered by name, each camera
+    (and its one-camera rig) numbered by its first image, frames, keypoints, descriptors and pose
+    priors carried over to the new numbers."""
+    with pycolmap.Database.open(src) as s, pycolmap.Database.open(dst) as d:
+        cameras = {c.camera_id: c for c in s.read_all_cameras()}
+        priors = {p.corr_data_id.id: p for p in s.read_all_pose_priors()}
+        new_camera: dict[int, int] = {}
+        new_rig: dict[int, int] = {}
+        for im in sorted(s.read_all_images(), key=lambda im: im.name):
+            if im.camera_id not in new_camera:
+                new_camera[im.camera_id] = d.write_camera(cameras[im.camera_id])
+                rig = pycolmap.Rig()
+                rig.add_ref_sensor(pycolmap.sensor_t(pycolmap.SensorType.CAMERA, new_camera[im.camera_id]))
+                new_rig[im.camera_id] = d.write_rig(rig)
+            image_id = d.write_image(pycolmap.Image(name=im.name, camera_id=new_camera[im.camera_id]))
+            sensor = pycolmap.sensor_t(pycolmap.SensorType.CAMERA, new_camera[im.camera_id])
+            frame = pycolmap.Frame()
+            frame.rig_id = new_rig[im.camera_id]
+            frame.add_data_id(pycolmap.data_t(sensor, image_id))
+            d.write_frame(frame)
+            d.write_keypoints(image_id, s.read_keypoints(im.image_id))
+            d.write_descriptors(image_id, s.read_descriptors(im.image_id))
+            if im.image_id in priors:
+                prior = priors[im.image_id]
+                prior.corr_data_id = pycolmap.data_t(sensor, image_id)
+                d.write_pose_prior(prior)
 
 
 def _check_extracted(db: Path, photos: PhotoSet) -> None:
