@@ -209,6 +209,7 @@ def time_depth_view(conf: PipelineConfig, ws: Workspace) -> tuple[float, int]:
 
     scene = Scene.from_json(ws.scene_json)
     dp.fill_sources(scene, conf.depth.num_views - 1)
+    dp.scene_uses_compiled_kernels(conf.model, conf.depth, scene.views)  # the stage's kernels
     device = setup_device(conf.depth.device)
     model = load_weights(conf.selfsup.weights, conf.model, ws.checkpoints).model.to(device).eval()
     inp = dp.view_inputs(ws, scene, 0, conf.depth, dp.scene_range(scene))

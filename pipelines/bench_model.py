@@ -32,7 +32,7 @@ import torch
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from patchrecon.config import ModelConfig  # noqa: E402
-from patchrecon.models import build_model  # noqa: E402
+from patchrecon.models import build_model, fasttaps  # noqa: E402
 from patchrecon.models.warping import inverse_warp, relative_pose  # noqa: E402
 from patchrecon.utils import peak_rss_mb  # noqa: E402
 
@@ -116,6 +116,7 @@ def model_conf(args) -> ModelConfig:
 
 def run_infer(args, W: int, H: int) -> dict:
     model = build_model(model_conf(args)).eval()
+    fasttaps.set_enabled(model.conf.compile_taps)  # the compiled sweeps, as the depth stage's large runs
     inputs = plane_scene(args.views, H, W)[:5]
     bf16 = args.dtype == "bf16"
 

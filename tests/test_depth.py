@@ -147,6 +147,22 @@ def test_the_compiled_kernels_are_used_on_large_runs_only(monkeypatch: pytest.Mo
     assert dp.use_compiled_kernels(ModelConfig(), small, [(360, 480)] * 12)
 
 
+def test_building_a_model_leaves_the_stage_s_choice_of_kernels(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The compiled sweeps are a stage's choice: a model built after it (the adaptation's, the
+    pseudo-label pass's) does not switch them back on. Before, ``MVSBase.__init__`` did, and any pass
+    that did not choose again compiled what the depth stage swept eagerly (the adaptation's loss before
+    its first step: 17.3 s instead of 2.1 s)."""
+    from patchrecon.config import ModelConfig
+    from patchrecon.models import build_model, fasttaps
+
+    monkeypatch.setitem(fasttaps._STATE, "enabled", False)
+    build_model(ModelConfig(compile_taps=True))
+    assert not fasttaps._STATE["enabled"]
+    assert dp.use_compiled_kernels(ModelConfig(), DepthConfig(), [(1200, 1600)] * 100)
+    build_model(ModelConfig(compile_taps=False))
+    assert fasttaps._STATE["enabled"]
+
+
 def test_the_feature_cache_gives_the_same_maps_and_computes_each_view_once(ws: Path) -> None:
     """Each view's 2D features are computed once for all the references that take it as a source,
     and the maps are those of a recomputation for every reference, bit for bit; the cache keeps to

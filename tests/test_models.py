@@ -236,11 +236,12 @@ def test_checkpoint_round_trip_and_mismatch(tmp_path):
 
 
 @pytest.mark.slow
-def test_fused_inference_volume_equals_training_volume_on_a_large_sweep():
+def test_fused_inference_volume_equals_training_volume_on_a_large_sweep(monkeypatch):
     """Above fasttaps.MIN_SAMPLES elements the inference branch holds the samples and runs the
     compiled variance; the autograd branch keeps running sums: same volume, also in bands."""
     from patchrecon.models import fasttaps
 
+    monkeypatch.setitem(fasttaps._STATE, "enabled", True)  # (a stage's choice; off by default)
     g = torch.Generator().manual_seed(5)
     B, C, H, W, D = 1, 8, 128, 128, 16
     assert B * C * D * H * W >= fasttaps.MIN_SAMPLES

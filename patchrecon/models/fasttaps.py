@@ -30,13 +30,16 @@ splat adds 3–5 s to a process's first step with Inductor's disk cache warm (13
 ~0.3 s a step already on 160×128 crops (2.0 → 1.7 s, 2 threads): it pays back after ~15 steps, and
 an adaptation in `run` runs at least ``selfsup.min_steps`` = 40."""
 
-_STATE: dict = {"enabled": True, "failed": False, "fn": None, "svar": None, "splat": None}
-"""``enabled``: the sweeps' kernels (the depth stage switches them per run); ``failed``: a compile failed in
-this process, so every kernel, the training splat included, stays eager."""
+_STATE: dict = {"enabled": False, "failed": False, "fn": None, "svar": None, "splat": None}
+"""``enabled``: the sweeps' kernels, off until a stage decides (``depth.use_compiled_kernels``: the depth
+stage, and the pseudo-label pass, the adaptation's loss and checks with the depth stage's choice);
+building a model does not switch them. ``failed``: a compile failed in this process, so every kernel,
+the training splat included, stays eager."""
 
 
 def set_enabled(enabled: bool) -> None:
-    """Switch the compiled path on / off (``ModelConfig.compile_taps``)."""
+    """Switch the sweeps' compiled path on / off for this process (a stage's choice from
+    ``ModelConfig.compile_taps`` and its maps' size)."""
     _STATE["enabled"] = bool(enabled) and not _STATE["failed"]
 
 

@@ -22,7 +22,7 @@ import torch.nn.functional as F
 
 from ..config import ModelConfig
 from ..errors import PatchreconError
-from . import fasttaps, spacing
+from . import spacing
 from .costvolume import rows_for_budget, variance_volume
 from .modules import (
     CostRegNet,
@@ -137,7 +137,6 @@ class MVSBase(nn.Module):
         self.channels_last = conf.channels_last
         self.feature_cache: FeatureCache | None = None
         """Set by the depth stage (``depth.DepthJob``); forward's ``view_keys`` then name the views."""
-        fasttaps.set_enabled(conf.compile_taps)
 
     def view_features(self, feature_net: nn.Module, images: torch.Tensor,
                       view_keys: tuple | None = None) -> list[list[torch.Tensor]]:
