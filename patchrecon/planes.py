@@ -263,22 +263,33 @@ def region_planes(support: np.ndarray, labels: np.ndarray, conf: PlanesConfig, r
         if blank_only and not blank[r]:
             continue
         sup = (near == r) & (support > 0)
-        if blank[r]:
-            sup &= reach
-        if sup.sum() < conf.min_support:
-            continue
         region = labels == r
         if conf.skip_top and region[0].any():
             continue
-        fit = fit_plane(x[sup], y[sup], 1.0 / support[sup].astype(np.float64), conf, region_rng)
-        if fit is None or fit[1].mean() < conf.min_inliers:
-            continue
-        plane, inliers = fit
-        spread = minor_spread(x[sup][inliers], y[sup][inliers])
-        if spread < conf.min_spread * minor_spread(x[region], y[region]):
-            continue  # support along a line (one edge of a strip) leaves the plane's tilt free
-        out[int(r)] = plane
+        tries = [sup & reach] if blank[r] else [sup, sup & reach] if conf.band_fallback else [sup]
+        for s in tries:
+            plane = accepted_plane(x, y, s, support, region, conf, region_rng)
+            if plane is not None:
+                out[int(r)] = plane
+                break
     return out
+
+
+def accepted_plane(x: np.ndarray, y: np.ndarray, sup: np.ndarray, support: np.ndarray, region: np.ndarray,
+                   conf: PlanesConfig, rng: np.random.Generator) -> np.ndarray | None:
+    """The plane (a, b, c) fitted to the confirmed depth ``support`` on the pixels ``sup`` (H, W) bool,
+    or None unless it has ``min_support`` pixels and the plane explains ``min_inliers`` of them spread
+    over ``region`` (H, W) bool (``min_spread``); x, y: ``pixel_grid``."""
+    if sup.sum() < conf.min_support:
+        return None
+    fit = fit_plane(x[sup], y[sup], 1.0 / support[sup].astype(np.float64), conf, rng)
+    if fit is None or fit[1].mean() < conf.min_inliers:
+        return None
+    plane, inliers = fit
+    spread = minor_spread(x[sup][inliers], y[sup][inliers])
+    if spread < conf.min_spread * minor_spread(x[region], y[region]):
+        return None  # support along a line (one edge of a strip) leaves the plane's tilt free
+    return plane
 
 
 def fill_region(out: np.ndarray, filled: np.ndarray, plane: np.ndarray, region: np.ndarray,

@@ -26,6 +26,39 @@ def test_fit_plane_recovers_inverse_depth_plane_among_outliers():
     assert inliers[wrong].mean() < 0.1
 
 
+def test_a_textured_region_whose_support_fits_no_plane_falls_back_to_its_edge_band():
+    """A region the photo shows texture on (not blank) whose confirmed pixels inside are scattered
+    guesses (no plane explains a quarter of them) and whose edge band lies on the true plane: without
+    ``band_fallback`` it gets no plane; with it the plane comes from the band, fills the unconfirmed
+    pixels and leaves the confirmed ones as they are."""
+    h, w = 60, 80
+    x, y = np.meshgrid(np.arange(w) / w, np.arange(h) / w)
+    truth = 1.0 / (0.002 * x + 0.001 * y + 0.001)
+    rng = np.random.default_rng(3)
+    labels = np.zeros((h, w), np.int32)
+    labels[1:-1, 1:-1] = 1
+    support = truth.astype(np.float32).copy()
+    inner = np.zeros((h, w), bool)
+    inner[4:-4, 4:-4] = True
+    support[inner] = (truth * rng.uniform(0.5, 1.5, (h, w)))[inner]  # scattered, fusion-confirmed guesses
+    support[~inner & (labels > 0)] = 0
+    support[::2, ::2][inner[::2, ::2]] = 0  # unconfirmed pixels inside
+    target = (labels > 0) & (support == 0)
+    grey = 128 + rng.normal(0, 3, (h, w))  # texture: not blank
+    depth = np.where(support > 0, support, truth * 0.5).astype(np.float32)
+    for fallback in (False, True):
+        conf = PlanesConfig(skip_top=False, min_spread=0.1, band_fallback=fallback)
+        assert not planes.blank_regions(grey, labels, conf.blank_std)[1]
+        out, filled = planes.plane_fill(depth, support, labels, conf, np.random.default_rng(0), (1.0, 1e4),
+                                        grey=grey)
+        if not fallback:
+            assert not filled.any() and np.array_equal(out, depth)
+            continue
+        assert filled[target].all() and not filled[support > 0].any()
+        assert np.abs(out[target] / truth[target] - 1).max() < 1e-3
+        assert np.array_equal(out[support > 0], depth[support > 0])
+
+
 def test_regions_split_blank_areas_at_edges_and_drop_texture():
     rgb = np.full((60, 80, 3), 200, np.uint8)
     rgb[:, 40:] = 120  # two blank halves, one edge between them
