@@ -564,10 +564,11 @@ class PlanesConfig:
     −0.012); with a per-pixel sky test (9×9-px grey differences at infinity against the plane, as
     ``sky_ratio`` / ``sky_margin``) keeping the plane off the sky, facade_weak F@2 0.282, rich 0.682
     (0.690 on)."""
-    band_fallback: bool = False
-    """A region that is not blank (``blank_std``) and whose plane is not accepted from all its
-    confirmed pixels tries once more from those on its edge band alone (``support_reach``), as a
-    blank region would; its confirmed depths stay as they are (no ``deep_tolerance`` replacement)."""
+    textured_support: str = "all"
+    """The support of a region that is not blank (``blank_std``): 'all' its confirmed pixels;
+    'band_fallback': those, and when they give no accepted plane, its edge band alone
+    (``support_reach``) as a blank region's; 'band': the edge band first, then all. Either way its
+    confirmed depths stay as they are (no ``deep_tolerance`` replacement)."""
     iterations: int = 1000
     """RANSAC hypotheses per region."""
     vote: bool = True

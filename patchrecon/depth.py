@@ -282,6 +282,7 @@ def main(conf: DepthConfig, model_conf: ModelConfig, ws: Path, overwrite: bool =
 
     ``executor``: where the views run (default local); views whose worker died are reported lost
     (PatchreconError after the others are written): a rerun computes only what is missing."""
+    planes.check_textured_support(conf.planes.textured_support)  # before the maps, not after
     ws = Workspace(ws)
     scene = Scene.from_json(ws.scene_json)
     fill_sources(scene, conf.num_views - 1)

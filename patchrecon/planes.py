@@ -266,13 +266,32 @@ def region_planes(support: np.ndarray, labels: np.ndarray, conf: PlanesConfig, r
         region = labels == r
         if conf.skip_top and region[0].any():
             continue
-        tries = [sup & reach] if blank[r] else [sup, sup & reach] if conf.band_fallback else [sup]
-        for s in tries:
+        for s in support_tries(sup, reach, bool(blank[r]), conf.textured_support):
             plane = accepted_plane(x, y, s, support, region, conf, region_rng)
             if plane is not None:
                 out[int(r)] = plane
                 break
     return out
+
+
+TEXTURED_SUPPORTS = ("all", "band_fallback", "band")
+"""``PlanesConfig.textured_support`` values."""
+
+
+def support_tries(sup: np.ndarray, reach: np.ndarray, blank: bool, textured: str) -> list[np.ndarray]:
+    """The supports (H, W) bool a region's plane is fitted to, in turn until one is accepted: a blank
+    region's edge band (``sup & reach``); a textured region's by ``textured`` (``TEXTURED_SUPPORTS``)."""
+    band = sup & reach
+    if blank:
+        return [band]
+    check_textured_support(textured)
+    return {"all": [sup], "band_fallback": [sup, band], "band": [band, sup]}[textured]
+
+
+def check_textured_support(value: str) -> None:
+    if value not in TEXTURED_SUPPORTS:
+        raise PatchreconError(f"unknown depth.planes.textured_support '{value}' "
+                              f"(choose from {', '.join(TEXTURED_SUPPORTS)})")
 
 
 def accepted_plane(x: np.ndarray, y: np.ndarray, sup: np.ndarray, support: np.ndarray, region: np.ndarray,
@@ -749,6 +768,7 @@ def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None =
     from .fusion.store import MapStore
 
     ws = Workspace(ws) if not isinstance(ws, Workspace) else ws
+    check_textured_support(conf.textured_support)
     scene = Scene.from_json(ws.scene_json)
     if not conf.enabled and not (refine is not None and refine.enabled):
         n = restore_network_maps(ws, scene)

@@ -9,6 +9,7 @@ import pytest
 
 from patchrecon import planes
 from patchrecon.config import FusionConfig, PlanesConfig
+from patchrecon.errors import PatchreconError
 from patchrecon.io.pfm import read_pfm, write_pfm
 from patchrecon.scene import Scene
 from patchrecon.workspace import Workspace
@@ -28,9 +29,9 @@ def test_fit_plane_recovers_inverse_depth_plane_among_outliers():
 
 def test_a_textured_region_whose_support_fits_no_plane_falls_back_to_its_edge_band():
     """A region the photo shows texture on (not blank) whose confirmed pixels inside are scattered
-    guesses (no plane explains a quarter of them) and whose edge band lies on the true plane: without
-    ``band_fallback`` it gets no plane; with it the plane comes from the band, fills the unconfirmed
-    pixels and leaves the confirmed ones as they are."""
+    guesses (no plane explains a quarter of them) and whose edge band lies on the true plane: with
+    ``textured_support`` 'all' it gets no plane; with 'band_fallback' the plane comes from the band,
+    fills the unconfirmed pixels and leaves the confirmed ones as they are; an unknown rule is refused."""
     h, w = 60, 80
     x, y = np.meshgrid(np.arange(w) / w, np.arange(h) / w)
     truth = 1.0 / (0.002 * x + 0.001 * y + 0.001)
@@ -47,7 +48,8 @@ def test_a_textured_region_whose_support_fits_no_plane_falls_back_to_its_edge_ba
     grey = 128 + rng.normal(0, 3, (h, w))  # texture: not blank
     depth = np.where(support > 0, support, truth * 0.5).astype(np.float32)
     for fallback in (False, True):
-        conf = PlanesConfig(skip_top=False, min_spread=0.1, band_fallback=fallback)
+        support_rule = "band_fallback" if fallback else "all"
+        conf = PlanesConfig(skip_top=False, min_spread=0.1, textured_support=support_rule)
         assert not planes.blank_regions(grey, labels, conf.blank_std)[1]
         out, filled = planes.plane_fill(depth, support, labels, conf, np.random.default_rng(0), (1.0, 1e4),
                                         grey=grey)
@@ -57,6 +59,9 @@ def test_a_textured_region_whose_support_fits_no_plane_falls_back_to_its_edge_ba
         assert filled[target].all() and not filled[support > 0].any()
         assert np.abs(out[target] / truth[target] - 1).max() < 1e-3
         assert np.array_equal(out[support > 0], depth[support > 0])
+    with pytest.raises(PatchreconError, match="textured_support 'edges'"):
+        planes.plane_fill(depth, support, labels, PlanesConfig(skip_top=False, textured_support="edges"),
+                          np.random.default_rng(0), (1.0, 1e4), grey=grey)
 
 
 def test_regions_split_blank_areas_at_edges_and_drop_texture():
