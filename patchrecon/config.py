@@ -567,8 +567,9 @@ class PlanesConfig:
     textured_support: str = "all"
     """The support of a region that is not blank (``blank_std``): 'all' its confirmed pixels;
     'band_fallback': those, and when they give no accepted plane, its edge band alone
-    (``support_reach``) as a blank region's; 'band': the edge band first, then all. Either way its
-    confirmed depths stay as they are (no ``deep_tolerance`` replacement)."""
+    (``support_reach``) as a blank region's; 'band': the edge band first, then all; 'band_checked':
+    the edge band's plane where it also explains ``min_inliers`` of all of them, else all. Either way
+    its confirmed depths stay as they are (no ``deep_tolerance`` replacement)."""
     iterations: int = 1000
     """RANSAC hypotheses per region."""
     vote: bool = True

@@ -266,26 +266,39 @@ def region_planes(support: np.ndarray, labels: np.ndarray, conf: PlanesConfig, r
         region = labels == r
         if conf.skip_top and region[0].any():
             continue
-        for s in support_tries(sup, reach, bool(blank[r]), conf.textured_support):
+        for s, checked in support_tries(sup, reach, bool(blank[r]), conf.textured_support):
             plane = accepted_plane(x, y, s, support, region, conf, region_rng)
-            if plane is not None:
-                out[int(r)] = plane
-                break
+            if plane is None:
+                continue
+            if checked and explained(plane, x, y, sup, support, conf) < conf.min_inliers:
+                continue  # the band's plane does not hold for the other confirmed pixels
+            out[int(r)] = plane
+            break
     return out
 
 
-TEXTURED_SUPPORTS = ("all", "band_fallback", "band")
+def explained(plane: np.ndarray, x: np.ndarray, y: np.ndarray, sup: np.ndarray, support: np.ndarray,
+              conf: PlanesConfig) -> float:
+    """Share of the confirmed depths ``support`` on ``sup`` (H, W) bool within ``tolerance`` of ``plane``."""
+    q = plane[0] * x[sup] + plane[1] * y[sup] + plane[2]
+    return float((np.abs(q * support[sup] - 1) < conf.tolerance).mean())
+
+
+TEXTURED_SUPPORTS = ("all", "band_fallback", "band", "band_checked")
 """``PlanesConfig.textured_support`` values."""
 
 
-def support_tries(sup: np.ndarray, reach: np.ndarray, blank: bool, textured: str) -> list[np.ndarray]:
-    """The supports (H, W) bool a region's plane is fitted to, in turn until one is accepted: a blank
+def support_tries(sup: np.ndarray, reach: np.ndarray, blank: bool, textured: str
+                  ) -> list[tuple[np.ndarray, bool]]:
+    """The supports (H, W) bool a region's plane is fitted to, in turn until one is accepted, each with
+    whether its plane must also explain ``min_inliers`` of all the region's confirmed pixels: a blank
     region's edge band (``sup & reach``); a textured region's by ``textured`` (``TEXTURED_SUPPORTS``)."""
     band = sup & reach
     if blank:
-        return [band]
+        return [(band, False)]
     check_textured_support(textured)
-    return {"all": [sup], "band_fallback": [sup, band], "band": [band, sup]}[textured]
+    return {"all": [(sup, False)], "band_fallback": [(sup, False), (band, False)],
+            "band": [(band, False), (sup, False)], "band_checked": [(band, True), (sup, False)]}[textured]
 
 
 def check_textured_support(value: str) -> None:
