@@ -64,6 +64,40 @@ def test_a_textured_region_whose_support_fits_no_plane_falls_back_to_its_edge_ba
                           np.random.default_rng(0), (1.0, 1e4), grey=grey)
 
 
+def test_band_checked_takes_the_edge_band_s_plane_only_where_the_region_s_own_support_holds_it():
+    """Textured regions, their edge band on the true plane. A floor whose confirmed pixels inside are
+    30 % on the truth, 45 % on a consistent wrong plane, the rest scattered: 'all' takes the wrong
+    plane, 'band' and 'band_checked' the truth. A region whose confirmed pixels inside all lie off the
+    band's plane (a curved surface seen as another plane): 'band' still takes the band's plane,
+    'band_checked' refuses it (it explains under ``min_inliers`` of the region) and takes the inside's."""
+    h, w = 60, 80
+    x, y = np.meshgrid(np.arange(w) / w, np.arange(h) / w)
+    truth = 1.0 / (0.002 * x + 0.001 * y + 0.001)
+    other = 1.0 / (0.001 * x + 0.003 * y + 0.0012)
+    rng = np.random.default_rng(4)
+    labels = np.zeros((h, w), np.int32)
+    labels[1:-1, 1:-1] = 1
+    inner = np.zeros((h, w), bool)
+    inner[4:-4, 4:-4] = True
+    grey = 128 + rng.normal(0, 3, (h, w))
+    draw = rng.random((h, w))
+    floor = np.where(draw < 0.3, truth, np.where(draw < 0.75, other, truth * rng.uniform(0.6, 1.4, (h, w))))
+    for inside, want in ((floor, {"all": other, "band": truth, "band_checked": truth}),
+                         (other, {"all": other, "band": truth, "band_checked": other})):
+        support = truth.astype(np.float32).copy()
+        support[inner] = inside[inner]
+        support[~inner & (labels > 0)] = 0
+        support[::2, ::2][inner[::2, ::2]] = 0
+        target = (labels > 0) & (support == 0)
+        depth = np.where(support > 0, support, truth * 0.5).astype(np.float32)
+        for rule, plane in want.items():
+            conf = PlanesConfig(skip_top=False, min_spread=0.1, textured_support=rule)
+            rng0 = np.random.default_rng(0)
+            out, filled = planes.plane_fill(depth, support, labels, conf, rng0, (1.0, 1e4), grey=grey)
+            assert filled[target].all(), rule
+            assert np.median(np.abs(out[target] / plane[target] - 1)) < 1e-3, rule
+
+
 def test_regions_split_blank_areas_at_edges_and_drop_texture():
     rgb = np.full((60, 80, 3), 200, np.uint8)
     rgb[:, 40:] = 120  # two blank halves, one edge between them
