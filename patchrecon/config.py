@@ -564,8 +564,16 @@ class PlanesConfig:
     −0.012); with a per-pixel sky test (9×9-px grey differences at infinity against the plane, as
     ``sky_ratio`` / ``sky_margin``) keeping the plane off the sky, facade_weak F@2 0.282, rich 0.682
     (0.690 on)."""
+    band_std: float = 0.6
+    """The regions that are not blank but whose spread (``blank_std``'s measure) is below this take
+    their plane by ``textured_support``; the others from all their confirmed pixels. 0.6: above
+    hard's surfaces (0.5: noise, exposure changes), below Sceaux's gravel and facade (0.6–1.1), dinoSR's
+    plaster (1.0–2.8) and the textured presets (0.7–3), whose confirmed pixels inside hold their planes
+    better than their edge bands (dinoSR with every textured region on the edge band's plane first: SfM
+    agreement 0.9114 → 0.9083)."""
     textured_support: str = "all"
-    """The support of a region that is not blank (``blank_std``): 'all' its confirmed pixels;
+    """The support of a region that is not blank (``blank_std``) but faint (``band_std``): 'all' its
+    confirmed pixels;
     'band_fallback': those, and when they give no accepted plane, its edge band alone
     (``support_reach``) as a blank region's; 'band': the edge band first, then all; 'band_checked':
     the edge band's plane where it also explains ``min_inliers`` of all of them, else all. Either way

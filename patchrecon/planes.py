@@ -204,12 +204,18 @@ def blank_regions(grey: np.ndarray, labels: np.ndarray, level: float) -> np.ndar
         >>> blank_regions(grey, labels, 0.35).tolist()
         [False, True, False]
     """
+    return region_spread(grey, labels) < level
+
+
+def region_spread(grey: np.ndarray, labels: np.ndarray) -> np.ndarray:
+    """(labels.max() + 1,) float: each region's median local spread of ``grey`` (H, W) (standard
+    deviation over 5×5 px, grey levels); inf for index 0 and absent labels."""
     g = grey.astype(np.float32)
     mean = cv2.blur(g, (5, 5))
     spread = np.sqrt(np.maximum(cv2.blur(g * g, (5, 5)) - mean * mean, 0))
     ids, medians = region_medians(spread, labels)
-    out = np.zeros(int(labels.max()) + 1, bool)
-    out[ids] = medians < level
+    out = np.full(int(labels.max()) + 1, np.inf)
+    out[ids] = medians
     return out
 
 
@@ -251,11 +257,14 @@ def pixel_grid(shape: tuple[int, int]) -> tuple[np.ndarray, np.ndarray]:
 
 
 def region_planes(support: np.ndarray, labels: np.ndarray, conf: PlanesConfig, rng: np.random.Generator,
-                  blank: np.ndarray, reach: np.ndarray, blank_only: bool = False) -> dict[int, np.ndarray]:
+                  blank: np.ndarray, reach: np.ndarray, faint: np.ndarray,
+                  blank_only: bool = False) -> dict[int, np.ndarray]:
     """The accepted plane (a, b, c) of every region of ``labels`` (H, W) that one fits, from the confirmed
     depth ``support`` (H, W) (0 elsewhere) within 3 px of it; a ``blank`` region (bool per label) only
-    from the support on its edge band and at most ``support_reach`` px inside (``reach`` (H, W)).
+    from the support on its edge band and at most ``support_reach`` px inside (``reach`` (H, W)); a
+    ``faint`` one (bool per label) by ``textured_support``, the others from all of it.
     ``blank_only``: the blank regions alone."""
+    check_textured_support(conf.textured_support)
     x, y = pixel_grid(labels.shape)
     near, seed, out = grown(labels), int(rng.integers(2**31)), {}
     for r in np.unique(labels[labels > 0]):
@@ -266,7 +275,8 @@ def region_planes(support: np.ndarray, labels: np.ndarray, conf: PlanesConfig, r
         region = labels == r
         if conf.skip_top and region[0].any():
             continue
-        for s, checked in support_tries(sup, reach, bool(blank[r]), conf.textured_support):
+        rule = conf.textured_support if faint[r] else "all"
+        for s, checked in support_tries(sup, reach, bool(blank[r]), rule):
             plane = accepted_plane(x, y, s, support, region, conf, region_rng)
             if plane is None:
                 continue
@@ -356,12 +366,17 @@ def fill_planes(out: np.ndarray, filled: np.ndarray, planes: dict[int, np.ndarra
 
 
 def region_masks(labels: np.ndarray, conf: PlanesConfig, grey: np.ndarray | None
-                 ) -> tuple[np.ndarray, np.ndarray]:
-    """(blank (labels.max() + 1,) bool: ``blank_regions`` of the photo ``grey``, every region when None;
-    reach (H, W) bool: ``edge_reach`` at ``support_reach``)."""
-    blank = (blank_regions(grey, labels, conf.blank_std) if grey is not None
-             else np.ones(int(labels.max()) + 1, bool))
-    return blank, edge_reach(labels, conf.support_reach)
+                 ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(blank (labels.max() + 1,) bool: the regions of the photo ``grey`` whose spread
+    (``region_spread``) is below ``blank_std``, every region when None; reach (H, W) bool:
+    ``edge_reach`` at ``support_reach``; faint (labels.max() + 1,) bool: the other regions whose
+    spread is below ``band_std``, where ``textured_support`` applies)."""
+    if grey is None:
+        n = int(labels.max()) + 1
+        return np.ones(n, bool), edge_reach(labels, conf.support_reach), np.zeros(n, bool)
+    spread = region_spread(grey, labels)
+    blank = spread < conf.blank_std
+    return blank, edge_reach(labels, conf.support_reach), ~blank & (spread < conf.band_std)
 
 
 def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf: PlanesConfig,
@@ -372,10 +387,10 @@ def plane_fill(depth: np.ndarray, support: np.ndarray, labels: np.ndarray, conf:
     A blank region (``blank_regions`` of the photo ``grey`` (H, W); every region when None) takes its
     plane from the support on its edge band and at most ``support_reach`` px inside, and the plane
     also replaces its confirmed depths deeper inside that are off it by more than ``deep_tolerance``."""
-    blank, reach = region_masks(labels, conf, grey)
+    blank, reach, faint = region_masks(labels, conf, grey)
     out, filled = depth.copy(), np.zeros(depth.shape, bool)
-    fill_planes(out, filled, region_planes(support, labels, conf, rng, blank, reach), labels, support, blank,
-                reach, conf, bounds)
+    fill_planes(out, filled, region_planes(support, labels, conf, rng, blank, reach, faint), labels, support,
+                blank, reach, conf, bounds)
     return out, filled
 
 
@@ -586,11 +601,11 @@ def fill_view(store, i: int, sources: list[int], fusion: FusionConfig, conf: Pla
                         np.zeros(depth.shape, np.float32), np.zeros(1, bool), {})
     rgb = store.colors(i).reshape(*depth.shape, 3)
     labels = dim_regions_removed(regions(rgb, conf), brightest(rgb), conf.min_brightness)
-    blank, reach = region_masks(labels, conf, store.grey(i))
+    blank, reach, faint = region_masks(labels, conf, store.grey(i))
     # the support is read only on the regions (blank_only: the blank ones) and their bands: those are tested
     tested = region_bands(labels, blank if blank_only else np.ones(len(blank), bool))
     support, _ = validated_depth(store, i, sources, fusion, pixels=tested)
-    planes = region_planes(support, labels, conf, np.random.default_rng(i), blank, reach, blank_only)
+    planes = region_planes(support, labels, conf, np.random.default_rng(i), blank, reach, faint, blank_only)
     out, filled = depth.copy(), np.zeros(depth.shape, bool)
     fill_planes(out, filled, planes, labels, support, blank, reach, conf, _bounds(view))
     return ViewFill(out, filled, labels, support, blank, planes)

@@ -49,7 +49,7 @@ def test_a_textured_region_whose_support_fits_no_plane_falls_back_to_its_edge_ba
     depth = np.where(support > 0, support, truth * 0.5).astype(np.float32)
     for fallback in (False, True):
         support_rule = "band_fallback" if fallback else "all"
-        conf = PlanesConfig(skip_top=False, min_spread=0.1, textured_support=support_rule)
+        conf = PlanesConfig(skip_top=False, min_spread=0.1, textured_support=support_rule, band_std=np.inf)
         assert not planes.blank_regions(grey, labels, conf.blank_std)[1]
         out, filled = planes.plane_fill(depth, support, labels, conf, np.random.default_rng(0), (1.0, 1e4),
                                         grey=grey)
@@ -91,11 +91,15 @@ def test_band_checked_takes_the_edge_band_s_plane_only_where_the_region_s_own_su
         target = (labels > 0) & (support == 0)
         depth = np.where(support > 0, support, truth * 0.5).astype(np.float32)
         for rule, plane in want.items():
-            conf = PlanesConfig(skip_top=False, min_spread=0.1, textured_support=rule)
+            conf = PlanesConfig(skip_top=False, min_spread=0.1, textured_support=rule, band_std=np.inf)
             rng0 = np.random.default_rng(0)
             out, filled = planes.plane_fill(depth, support, labels, conf, rng0, (1.0, 1e4), grey=grey)
             assert filled[target].all(), rule
             assert np.median(np.abs(out[target] / plane[target] - 1)) < 1e-3, rule
+        # a region whose photo is textured beyond band_std (this one's spread ~3) keeps the plane of all
+        conf = PlanesConfig(skip_top=False, min_spread=0.1, textured_support="band_checked", band_std=0.6)
+        out, _ = planes.plane_fill(depth, support, labels, conf, rng0, (1.0, 1e4), grey=grey)
+        assert np.median(np.abs(out[target] / other[target] - 1)) < 1e-3
 
 
 def test_regions_split_blank_areas_at_edges_and_drop_texture():
