@@ -571,13 +571,27 @@ class PlanesConfig:
     plaster (1.0–2.8) and the textured presets (0.7–3), whose confirmed pixels inside hold their planes
     better than their edge bands (dinoSR with every textured region on the edge band's plane first: SfM
     agreement 0.9114 → 0.9083)."""
-    textured_support: str = "all"
+    textured_support: str = "band_checked"
     """The support of a region that is not blank (``blank_std``) but faint (``band_std``): 'all' its
-    confirmed pixels;
-    'band_fallback': those, and when they give no accepted plane, its edge band alone
-    (``support_reach``) as a blank region's; 'band': the edge band first, then all; 'band_checked':
-    the edge band's plane where it also explains ``min_inliers`` of all of them, else all. Either way
-    its confirmed depths stay as they are (no ``deep_tolerance`` replacement)."""
+    confirmed pixels; 'band_fallback': those, and when they give no accepted plane, its edge band
+    alone (``support_reach``) as a blank region's; 'band': the edge band first, then all;
+    'band_checked': the edge band's plane where it also explains ``min_inliers`` of all of them, else
+    all. Either way its confirmed depths stay as they are (no ``deep_tolerance`` replacement).
+
+    Why (stop 40): on hard's floor (30 views 640×480, seed 945, view 0) the confirmed pixels inside
+    were 0.26 within 1 % of GT (the network's consistent guesses), those on its edge band 0.70;
+    RANSAC over all of them put 0.64 of the floor within 1 % and, after 40 steps of adaptation, found
+    no plane at all (0.07), where the band's plane gave 0.87. Measured by the pass rerun on the
+    shipped network's maps, 'all' → 'band_checked' (band_std 0.6), within 1 % / weak / F@2: selection
+    seed 931 (8 presets, 8 views 320×240) 0.6324 / 0.4663 / 0.5357 → 0.6347 / 0.4732 / 0.5367 (hard
+    0.189 → 0.207; only hard, weak and facade_weak change); report seeds 991–993 (24 scenes) 0.6254 /
+    0.4570 / 0.5306 → 0.6268 / 0.4609 / 0.5320 (5 scenes up, 3 down); seed 994 at 30 views 640×480
+    (weak, facade_weak, lighting, hard) 0.5996 / 0.4982 / 0.6830 → 0.5960 / 0.4927 / 0.6974 (hard
+    0.354 → 0.336 within 1 %, F@2 0.480 → 0.538); seed 945's hard (30 views) 0.381 / F@2 0.500 →
+    0.377 / 0.612, adapted (40 steps) 0.341 / 0.394 → 0.430 / 0.667. templeSR, dinoSR and Sceaux:
+    the same clouds (no faint region). 'band' (every textured region, no check): 931 +0.0034 / F@2
+    +0.0022 but dinoSR's SfM agreement 0.9114 → 0.9083 and Sceaux's ground coverage 0.520 → 0.511;
+    'band_fallback': 931 +0.0001."""
     iterations: int = 1000
     """RANSAC hypotheses per region."""
     vote: bool = True

@@ -16,7 +16,9 @@ white floor, a wall, plaster): fusion keeps little of it. Per view, after every 
    plane: 1/d = a·x + b·y + c); accepted when it explains ``min_inliers`` of the support, spread over
    the region (``min_spread``), and the region does not reach the photo's top row (``skip_top``: the
    sky, whose far guesses the network makes consistently); the region's unconfirmed pixels take its
-   depth (within the view's range);
+   depth (within the view's range). A faint region (spread between ``blank_std`` and ``band_std``)
+   takes its edge band's plane first where that plane also explains its other confirmed pixels
+   (``textured_support``);
 4. **vote** (``depth.planes.vote``, ``patchrecon.plane_vote``) — once every view has its planes, a
    blank region takes another view's plane of the same surface where that one agrees with the other
    views' maps and its own does not (RANSAC in one view can take a wrong plane, or none);
