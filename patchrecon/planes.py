@@ -304,16 +304,18 @@ def support_tries(sup: np.ndarray, reach: np.ndarray, blank: bool, textured: str
                   ) -> list[tuple[np.ndarray, bool]]:
     """The supports (H, W) bool a region's plane is fitted to, in turn until one is accepted, each with
     whether its plane must also explain ``min_inliers`` of all the region's confirmed pixels: a blank
-    region's edge band (``sup & reach``); a textured region's by ``textured`` (``TEXTURED_SUPPORTS``)."""
+    region's edge band (``sup & reach``); a textured region's by ``textured`` (``TEXTURED_SUPPORTS``,
+    checked by ``region_planes``)."""
     band = sup & reach
     if blank:
         return [(band, False)]
-    check_textured_support(textured)
     return {"all": [(sup, False)], "band_fallback": [(sup, False), (band, False)],
             "band": [(band, False), (sup, False)], "band_checked": [(band, True), (sup, False)]}[textured]
 
 
 def check_textured_support(value: str) -> None:
+    """One line for an unknown ``PlanesConfig.textured_support``: ``region_planes`` (every caller of the
+    planes) and the depth stage before its maps."""
     if value not in TEXTURED_SUPPORTS:
         raise PatchreconError(f"unknown depth.planes.textured_support '{value}' "
                               f"(choose from {', '.join(TEXTURED_SUPPORTS)})")
@@ -798,7 +800,6 @@ def main(conf: PlanesConfig, ws: Path | Workspace, fusion: FusionConfig | None =
     from .fusion.store import MapStore
 
     ws = Workspace(ws) if not isinstance(ws, Workspace) else ws
-    check_textured_support(conf.textured_support)
     scene = Scene.from_json(ws.scene_json)
     if not conf.enabled and not (refine is not None and refine.enabled):
         n = restore_network_maps(ws, scene)
