@@ -306,7 +306,10 @@ class SelfSupConfig:
     −0.0013 / −0.0007; ``train.freeze`` [features]: −0.0015 / −0.0081; ``pseudo_teacher``);
     seed 991 +0.0042 / −0.0047, training seed 1 +0.0125 / −0.0012 (weak F@2 0.592 → 0.557 / 0.582).
     With the former 1.5 % replacement, unvalidated, it gained +0.012 (931) / +0.013 (991) within 1 %
-    over no adaptation, the photometric adaptation +0.004 / +0.005."""
+    over no adaptation, the photometric adaptation +0.004 / +0.005.
+    Stop 41, generation 3 and stop 40's planes rule, report seed 991 alone, training seeds 0 / 1:
+    +0.0064 / +0.0045 within 1 % and +0.0030 / +0.0057 F@2 over the photometric adaptation (6 and 5
+    of 8 scenes; the model card's table); not yet measured on the selection seed 931, so still 0."""
     pseudo_teacher: str = "start"
     """Whose depth round 1 labels: 'start' (the start network) or 'adapted' (a photometric round first:
     the ``steps`` are split over 1 + ``pseudo_rounds`` rounds, round 1 adapts without labels and its
