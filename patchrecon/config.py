@@ -309,7 +309,8 @@ class SelfSupConfig:
     over no adaptation, the photometric adaptation +0.004 / +0.005.
     Stop 41, generation 3 and stop 40's planes rule, report seed 991 alone, training seeds 0 / 1:
     +0.0064 / +0.0045 within 1 % and +0.0030 / +0.0057 F@2 over the photometric adaptation (6 and 5
-    of 8 scenes; the model card's table); not yet measured on the selection seed 931, so still 0."""
+    of 8 scenes; the model card's table); on the selection seed 931 only 3 scenes so far (mean
+    −0.0005, weak −0.024), so still 0."""
     pseudo_teacher: str = "start"
     """Whose depth round 1 labels: 'start' (the start network) or 'adapted' (a photometric round first:
     the ``steps`` are split over 1 + ``pseudo_rounds`` rounds, round 1 adapts without labels and its
