@@ -291,26 +291,25 @@ class SelfSupConfig:
     128×160, no pseudo-labels, no validation), depth within 1 % / F@2: no adaptation 0.5945 / 0.4933,
     'config' (VGG on, the paper's λ4 0.01 on the depth range) 0.5883 / 0.4873, 'checkpoint' 0.5987 /
     0.5036 (with lr 5e-5 instead of 2e-4: 0.5982 / 0.5011)."""
-    pseudo_rounds: int = 0
+    pseudo_rounds: int = 1
     """Pseudo-label self-training rounds (0: photometric objective only). Round 1: the start network's
     depth → pseudo-labels (``patchrecon.pseudo``) → adaptation with ``loss.w_pseudo``; round r + 1
     recomputes the labels with round r's network. The ``steps`` are split evenly over the rounds.
     Each round adds one labelling pass (with ``pseudo_complete`` a completed depth pass of every view
     at ``max_image_size``); in `run` the rounds are dropped when that pass does not fit the budget
-    (``selfsup_sizing.plan_for``). Off by default since the planes pass replaces a blank region's
-    near-plane guesses (``depth.planes.deep_tolerance``), which gave the round most of its gain:
-    held-out synthetic scenes (8 presets, 8 views 320×240, 40 steps of 128×160, the checkpoint's
-    objective, validated), one completed round over the photometric adaptation, depth within 1 % /
-    F@2: seed 931 (chose) +0.0008 / −0.0033 (``loss.pseudo_beta`` 0.003: +0.0004 / −0.0036; ``lr``
-    1e-4: −0.0020 / −0.0062; ``loss.w_pseudo`` 0.3: −0.0029 / −0.0055; no labels on blank regions:
-    −0.0013 / −0.0007; ``train.freeze`` [features]: −0.0015 / −0.0081; ``pseudo_teacher``);
-    seed 991 +0.0042 / −0.0047, training seed 1 +0.0125 / −0.0012 (weak F@2 0.592 → 0.557 / 0.582).
-    With the former 1.5 % replacement, unvalidated, it gained +0.012 (931) / +0.013 (991) within 1 %
-    over no adaptation, the photometric adaptation +0.004 / +0.005.
-    Stop 41, generation 3 and stop 40's planes rule, report seed 991 alone, training seeds 0 / 1:
-    +0.0064 / +0.0045 within 1 % and +0.0030 / +0.0057 F@2 over the photometric adaptation (6 and 5
-    of 8 scenes; the model card's table); on the selection seed 931 only 3 scenes so far (mean
-    −0.0005, weak −0.024), so still 0."""
+    (``selfsup_sizing.plan_for``). On since stop 42, measured with generation 3 and stop 40's planes
+    rule (held-out 8 presets, 8 views 320×240, 40 steps, validated; the model card): one round over
+    the photometric adaptation, depth within 1 % / F@2, selection seed 931 +0.0046 ± 0.0053 / +0.0023
+    (5 of 8 scenes; over no adaptation +0.0079 ± 0.0035 on 6 of 8, the photometric steps +0.0033 on
+    2), report seed 991 +0.0064 ± 0.0023 / +0.0030 and, training seed 1, +0.0045 ± 0.0019 / +0.0057.
+    It loses on 931's weak preset (0.768 → 0.744 within 1 %, still above no adaptation's 0.737).
+    On the real scenes, `selfsupervise` of 40 steps then depth, SfM points within 1 % (the round
+    also trains on them): templeSR 0.9441 → 0.9482, dinoSR 0.9410 → 0.9435 (no adaptation 0.9405 /
+    0.9114), for ~20 % more adaptation time (the labelling pass: 72 / 95 s at one thread).
+    Off until then: with generation 2 and the planes' former near-plane replacement it gained within
+    1 % / F@2 over the photometric adaptation on seed 931 +0.0008 / −0.0033 (``loss.pseudo_beta``
+    0.003, ``lr`` 1e-4, ``loss.w_pseudo`` 0.3, no labels on blank regions, ``train.freeze``
+    [features], ``pseudo_teacher``: no better) and on seed 991 +0.0042 / −0.0047."""
     pseudo_teacher: str = "start"
     """Whose depth round 1 labels: 'start' (the start network) or 'adapted' (a photometric round first:
     the ``steps`` are split over 1 + ``pseudo_rounds`` rounds, round 1 adapts without labels and its

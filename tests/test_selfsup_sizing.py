@@ -111,6 +111,7 @@ def test_plan_for_sizes_only_what_the_user_left_at_its_default(tmp_path: Path) -
 def test_an_explicit_crop_is_the_crop_the_steps_are_sized_for(tmp_path: Path) -> None:
     ws = Workspace(make_plane_scene(tmp_path / "ws", n_views=4, width=320, height=256))
     conf = PipelineConfig()
+    conf.selfsup.pseudo_rounds = 0  # (the photometric budget: no labelling pass to pay first)
     conf.selfsup.max_minutes = 0.95  # 57 s: two checks (11.2 s) + 40 steps of 192×256 (1.12 s), not 224×288
     chosen = sz.plan_for(conf, ws, lambda c, w: (1.0, 640 * 480))
     assert not chosen.skip and chosen.steps == 40 and (chosen.height, chosen.width) == (192, 256)
