@@ -299,14 +299,15 @@ class SelfSupConfig:
     at ``max_image_size``); in `run` the rounds are dropped when that pass does not fit the budget
     (``selfsup_sizing.plan_for``). On since stop 42, measured with generation 3 and stop 40's planes
     rule (held-out 8 presets, 8 views 320×240, 40 steps, validated; the model card): one round over
-    the photometric adaptation, depth within 1 % / F@2, selection seed 931 +0.0046 ± 0.0053 / +0.0023
-    (5 of 8 scenes; over no adaptation +0.0079 ± 0.0035 on 6 of 8, the photometric steps +0.0033 on
-    2), report seed 991 +0.0064 ± 0.0023 / +0.0030 and, training seed 1, +0.0045 ± 0.0019 / +0.0057.
-    It loses on 931's weak preset (0.768 → 0.744 within 1 %, still above no adaptation's 0.737).
+    the photometric adaptation, depth within 1 % / F@2, training seeds 0 / 1: selection seed 931
+    +0.0046 ± 0.0053 / +0.0059 ± 0.0051 and +0.0023 / −0.0004 (5 of 8 scenes each; training-seed
+    noise 0.0012–0.0025 / 0.0032; over no adaptation +0.0079 / +0.0067, the photometric steps
+    +0.0033 / +0.0008), report seed 991 +0.0064 ± 0.0023 / +0.0045 ± 0.0019 and +0.0030 / +0.0057.
+    It loses on 931's weak preset (0.768 / 0.755 → 0.744 / 0.736, no adaptation 0.737).
     On the real scenes, `selfsupervise` of 40 steps then depth, SfM points within 1 % (the round
     also trains on them): templeSR 0.9441 → 0.9482, dinoSR 0.9410 → 0.9435 (no adaptation 0.9405 /
     0.9114), for ~20 % more adaptation time (the labelling pass: 72 / 95 s at one thread).
-    Off until then: with generation 2 and the planes' former near-plane replacement it gained within
+    Off until then: with generation 2 and the planes pass before stop 40's rule it gained within
     1 % / F@2 over the photometric adaptation on seed 931 +0.0008 / −0.0033 (``loss.pseudo_beta``
     0.003, ``lr`` 1e-4, ``loss.w_pseudo`` 0.3, no labels on blank regions, ``train.freeze``
     [features], ``pseudo_teacher``: no better) and on seed 991 +0.0042 / −0.0047."""
