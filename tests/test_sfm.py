@@ -252,6 +252,9 @@ def test_interrupted_run_resumes_from_its_database(scene, sfm_run, tmp_path):
     assert not (out / ".sfm" / "extracted.db").exists()
 
 
+# Out of the default suite while its flake is open: 1 of 10 fresh pytest processes gave another model
+# (1514 points against 1564); 20 runs in one script process never did (stop 42). `make test-all` runs it.
+@pytest.mark.slow
 def test_an_extraction_interrupted_resumes_from_its_staging_database(scene, sfm_run, tmp_path):
     """Killed while extracting: database.db does not exist yet (it is renamed into place complete),
     the staging database holds some photos; the next try extracts only the others and numbers all of
