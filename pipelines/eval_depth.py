@@ -202,7 +202,8 @@ def main(argv: list[str] | None = None) -> int:
     p.add_argument("--width", type=int, default=320)
     p.add_argument("--height", type=int, default=240)
     p.add_argument("--adapt", type=int, default=0, help="selfsupervise steps before depth (0: none); "
-                   "selfsup settings (e.g. selfsup.pseudo_rounds=1) through --set")
+                   "selfsup settings through --set (selfsup.pseudo_rounds=0: the photometric steps alone, "
+                   "without the default pseudo-label round)")
     p.add_argument("--fuse", action="store_true", help="also fuse and score the cloud (F@1/2/5)")
     p.add_argument("--textures", type=Path, default=None, help="photo folder of the photo presets")
     p.add_argument("--set", dest="sets", action="append", default=[], metavar="KEY=VALUE",
