@@ -252,13 +252,24 @@ def test_interrupted_run_resumes_from_its_database(scene, sfm_run, tmp_path):
     assert not (out / ".sfm" / "extracted.db").exists()
 
 
-# Out of the default suite while its flake is open: 1 of 10 fresh pytest processes gave another model
-# (1514 points against 1564); 20 runs in one script process never did (stop 42). `make test-all` runs it.
-@pytest.mark.slow
+def features_by_name(db: Path) -> dict[str, tuple]:
+    """Name → (image id, camera model and params, keypoints bytes, descriptors bytes) of a database."""
+    with pycolmap.Database.open(db) as d:
+        out = {}
+        for im in d.read_all_images():
+            cam = d.read_camera(im.camera_id)
+            keypoints, descriptors = d.read_keypoints(im.image_id), d.read_descriptors(im.image_id).data
+            out[im.name] = (im.image_id, cam.model.name, tuple(cam.params), keypoints.tobytes(),
+                            descriptors.tobytes())
+        return out
+
+
 def test_an_extraction_interrupted_resumes_from_its_staging_database(scene, sfm_run, tmp_path):
     """Killed while extracting: database.db does not exist yet (it is renamed into place complete),
     the staging database holds some photos; the next try extracts only the others and numbers all of
-    them by name, giving the same model as an uninterrupted run."""
+    them by name: the database the mapper gets is the uninterrupted run's, bit for bit, and so is the
+    model up to the mapper's own rare difference (stop 42: once 1514 points against 1564, which 82
+    later runs of both paths in fresh processes never repeated, their databases and matches identical)."""
     root, _ = scene
     out = tmp_path / "ws"
     shutil.copytree(sfm_run[0], out)
@@ -277,8 +288,12 @@ def test_an_extraction_interrupted_resumes_from_its_staging_database(scene, sfm_
     with pycolmap.Database.open(scratch / "database.db") as d:
         assert [im.name for im in sorted(d.read_all_images(), key=lambda im: im.image_id)] == names
     assert not (scratch / "extracted.db").exists()
-    uninterrupted = Workspace(sfm_run[0]).sparse / "points3D.bin"
-    assert (ws.sparse / "points3D.bin").read_bytes() == uninterrupted.read_bytes()
+    assert features_by_name(scratch / "database.db") == features_by_name(sfm_run[0] / ".sfm" / "database.db")
+    resumed, uninterrupted = read_model(ws.sparse), read_model(Workspace(sfm_run[0]).sparse)
+    assert resumed.num_reg_images() == uninterrupted.num_reg_images() == 8
+    assert abs(resumed.num_points3D() - uninterrupted.num_points3D()) <= 0.05 * uninterrupted.num_points3D()
+    err = evaluate_poses(poses_by_name(resumed), poses_by_name(uninterrupted))
+    assert err["max_center_error_pct"] < 0.5 and err["max_rotation_error_deg"] < 0.2
 
 
 def test_the_name_order_copy_carries_cameras_keypoints_and_pose_priors(scene, tmp_path):
