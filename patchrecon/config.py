@@ -531,15 +531,27 @@ class PlanesConfig:
     with the earlier shared draws) dinoSR fell to 0.919–0.924, where the test with those same draws
     reproduced 0.929 exactly; Sceaux's ground fell to 0.514–0.516, but the test with those draws gave
     0.519 there too, so on Sceaux the difference is mostly the draws."""
-    blank_std: float = 0.35
+    blank_std: float = 0.55
     """A region is blank when the median local spread of its photo (standard deviation over 5×5 px,
     grey levels, after the 1-px blur) is below this (0: none is). Measured per region: the synthetic
-    blank surfaces 0.2 (weak, facade_weak), hard's 0.5 (noise, exposure changes); Sceaux's gravel and
-    facade 0.6–1.1, dinoSR's plaster 1.0–2.8, the textured presets 0.7–3. On real photos, sensor
-    noise keeps most surfaces above it: there the network sees something and its confirmed depths
-    inside a region are kept as support. At 0.55 (hard's surfaces blank too; seed 991) hard's within
-    1 % falls 0.193 → 0.178: the floor's planes are 5 % and more off (its edges include cast
-    shadows, which the moving light moves between views)."""
+    blank surfaces 0.2 (weak, facade_weak), hard's 0.46–0.51 (noise, exposure changes; its box faces
+    up to 0.57); Sceaux's sky 0.49–0.57, its gravel and facade 0.6–1.1, dinoSR's plaster 1.0–2.8, the
+    textured presets 0.7–3. On real photos, sensor noise keeps most surfaces above it: there the
+    network sees something and its confirmed depths inside a region are kept as support.
+
+    0.35 → 0.55 (stop 43): hard's walls, box faces and shadowed floor patches become blank, so their
+    planes rest on the edge band alone, and the network's consistent guesses inside them (0.04–0.39
+    within 1 % of GT on seed 931, against 0.5–0.7 on the band) no longer hold them. The pass rerun
+    on the shipped network's maps, hard's within 1 % / F@2: selection seed 931 0.207 / 0.173 → 0.245
+    / 0.272; report seeds 991–994 0.175 / 0.142 → 0.178 / 0.171, 0.202 / 0.166 → 0.219 / 0.231, 0.215
+    / 0.201 → 0.258 / 0.206, 0.201 / 0.205 → 0.202 / 0.246; seed 998 at 30 views 640×480 0.367 /
+    0.601 → 0.513 / 0.747. facade_weak: 931 0.5944 / 0.3370 → 0.5957 / 0.3380; 991–993 F@2 0.2671 →
+    0.2719, 0.3143 → 0.3150, 0.3298 → 0.3275. The other six presets of 931, and weak, lighting and
+    noisy of 991, are the same bit for bit (no region between the two levels); so are the clouds of
+    templeSR, dinoSR and Sceaux (Sceaux's sky regions turn blank, but reach the top row: no plane).
+    The big floor of hard stays wrong: its band is half the occluders' edges and the moving shadows',
+    and its plane comes out 20 % near (931, view 3). Earlier (an older network, before the band's
+    check and the vote's fixes) 0.55 had cost hard 0.193 → 0.178 on seed 991."""
     tolerance: float = 0.015
     """Relative depth error of a plane's inliers."""
     deep_tolerance: float = 0.003
@@ -571,7 +583,8 @@ class PlanesConfig:
     band_std: float = 0.6
     """The regions that are not blank but whose spread (``blank_std``'s measure) is below this take
     their plane by ``textured_support``; the others from all their confirmed pixels. 0.6: above
-    hard's surfaces (0.5: noise, exposure changes), below Sceaux's gravel and facade (0.6–1.1), dinoSR's
+    hard's surfaces (0.5: noise, exposure changes; blank since ``blank_std`` 0.55, so this band now
+    holds only the regions between 0.55 and 0.6), below Sceaux's gravel and facade (0.6–1.1), dinoSR's
     plaster (1.0–2.8) and the textured presets (0.7–3), whose confirmed pixels inside hold their planes
     better than their edge bands (dinoSR with every textured region on the edge band's plane first: SfM
     agreement 0.9114 → 0.9083)."""
