@@ -549,9 +549,11 @@ class PlanesConfig:
     0.2719, 0.3143 → 0.3150, 0.3298 → 0.3275. The other six presets of 931, and weak, lighting and
     noisy of 991, are the same bit for bit (no region between the two levels); so are the clouds of
     templeSR, dinoSR and Sceaux (Sceaux's sky regions turn blank, but reach the top row: no plane).
-    The big floor of hard stays wrong: its band is half the occluders' edges and the moving shadows',
-    and its plane comes out 20 % near (931, view 3). Earlier (an older network, before the band's
-    check and the vote's fixes) 0.55 had cost hard 0.193 → 0.178 on seed 991."""
+    The big floor of hard stays wrong (931, view 3: its plane 19 % near): only 2 % of its edge band's
+    confirmed pixels lie on the floor, the rest on the surfaces around it; its own edges are the cast
+    shadows, which the moving light moves, so fusion confirms none of them. Earlier (an older
+    network, before the band's check and the vote's fixes) 0.55 had cost hard 0.193 → 0.178 on seed
+    991."""
     tolerance: float = 0.015
     """Relative depth error of a plane's inliers."""
     deep_tolerance: float = 0.003
