@@ -268,8 +268,8 @@ def test_an_extraction_interrupted_resumes_from_its_staging_database(scene, sfm_
     """Killed while extracting: database.db does not exist yet (it is renamed into place complete),
     the staging database holds some photos; the next try extracts only the others and numbers all of
     them by name: the database the mapper gets is the uninterrupted run's, bit for bit, and so is the
-    model up to the mapper's own rare difference (stop 42: once 1514 points against 1564, which 82
-    later runs of both paths in fresh processes never repeated, their databases and matches identical)."""
+    model up to the mapper's own rare difference (stop 42: once 1514 points against 1564, which 62
+    later fresh processes running both paths never repeated, their databases and matches identical)."""
     root, _ = scene
     out = tmp_path / "ws"
     shutil.copytree(sfm_run[0], out)
