@@ -550,8 +550,10 @@ class PlanesConfig:
     noisy of 991, are the same bit for bit (no region between the two levels); so are the clouds of
     templeSR, dinoSR and Sceaux (Sceaux's sky regions turn blank, but reach the top row: no plane).
     The big floor of hard stays wrong (931, view 3: its plane 19 % near): only 2 % of its edge band's
-    confirmed pixels lie on the floor, the rest on the surfaces around it; its own edges are the cast
-    shadows, which the moving light moves, so fusion confirms none of them. Earlier (an older
+    confirmed pixels lie on the floor, the rest on the surfaces around it (its own edges are mostly
+    cast shadows, which the moving light moves: likely why so few are confirmed, not measured edge by
+    edge). At 30 views 640×480 (seed 998) a few of weak's and lighting's regions lie between the two
+    levels: within 1 % 0.7088 → 0.7092 and 0.7509 → 0.7521. Earlier (an older
     network, before the band's check and the vote's fixes) 0.55 had cost hard 0.193 → 0.178 on seed
     991."""
     tolerance: float = 0.015
