@@ -4,6 +4,7 @@ a synthetic scene whose blank surfaces carry noise instead of depth."""
 import json
 from pathlib import Path
 
+import cv2
 import numpy as np
 import pytest
 
@@ -100,6 +101,45 @@ def test_band_checked_takes_the_edge_band_s_plane_only_where_the_region_s_own_su
         conf = PlanesConfig(skip_top=False, min_spread=0.1, textured_support="band_checked", band_std=0.6)
         out, _ = planes.plane_fill(depth, support, labels, conf, rng0, (1.0, 1e4), grey=grey)
         assert np.median(np.abs(out[target] / other[target] - 1)) < 1e-3
+
+
+def test_a_surface_as_noisy_as_hard_s_is_blank_and_takes_its_edge_band_s_plane():
+    """hard's surfaces: sensor noise gives the 1-px-blurred photo a spread of ~0.5 (above the old
+    ``blank_std`` 0.35). The confirmed pixels inside are the network's consistent guesses (60 % on a
+    wrong plane, 10 % on the truth), the edge band is on the truth. At the default ``blank_std`` the
+    region is blank: its plane comes from the band and replaces the guesses inside; at 0.35 it was
+    faint, the band's plane explained too few of its pixels, and the guesses' plane was taken."""
+    h, w = 60, 80
+    x, y = np.meshgrid(np.arange(w) / w, np.arange(h) / w)
+    truth = 1.0 / (0.002 * x + 0.001 * y + 0.001)
+    other = 1.0 / (0.001 * x + 0.003 * y + 0.0012)
+    rng = np.random.default_rng(5)
+    labels = np.zeros((h, w), np.int32)
+    labels[1:-1, 1:-1] = 1
+    inner = np.zeros((h, w), bool)
+    inner[4:-4, 4:-4] = True
+    grey = cv2.GaussianBlur((200 + rng.normal(0, 2.1, (h, w))).astype(np.float32), (0, 0), 1.0)
+    spread = planes.region_spread(grey, labels)[1]
+    assert 0.45 < spread < 0.5 < PlanesConfig().blank_std  # hard's surfaces: 0.46–0.51
+    draw = rng.random((h, w))
+    guesses = np.where(draw < 0.1, truth, np.where(draw < 0.7, other, truth * rng.uniform(0.6, 1.4, (h, w))))
+    support = truth.astype(np.float32).copy()
+    support[inner] = guesses[inner]
+    support[~inner & (labels > 0)] = 0
+    support[::2, ::2][inner[::2, ::2]] = 0
+    target = (labels > 0) & (support == 0)
+    depth = np.where(support > 0, support, truth * 0.5).astype(np.float32)
+    wrong_inside = inner & (support > 0) & (np.abs(support / truth - 1) > 0.01)
+    for blank_std, plane in ((PlanesConfig().blank_std, truth), (0.35, other)):
+        conf = PlanesConfig(skip_top=False, min_spread=0.1, blank_std=blank_std)
+        out, filled = planes.plane_fill(depth, support, labels, conf, np.random.default_rng(0), (1.0, 1e4),
+                                        grey=grey)
+        assert filled[target].all(), blank_std
+        assert np.median(np.abs(out[target] / plane[target] - 1)) < 1e-3, blank_std
+    assert np.median(np.abs(out[wrong_inside] / support[wrong_inside] - 1)) < 1e-6  # faint: guesses kept
+    conf = PlanesConfig(skip_top=False, min_spread=0.1)
+    out, _ = planes.plane_fill(depth, support, labels, conf, np.random.default_rng(0), (1.0, 1e4), grey=grey)
+    assert np.median(np.abs(out[wrong_inside] / truth[wrong_inside] - 1)) < 1e-3  # blank: replaced
 
 
 def test_regions_split_blank_areas_at_edges_and_drop_texture():
