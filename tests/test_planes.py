@@ -65,32 +65,45 @@ def test_a_textured_region_whose_support_fits_no_plane_falls_back_to_its_edge_ba
                           np.random.default_rng(0), (1.0, 1e4), grey=grey)
 
 
+def _floor() -> tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray]:
+    """A 60×80 view's one region (all but a 1-px border): its true depth (a plane), another plane's
+    depth, the labels, and the pixels more than 4 px inside (where fusion confirms guesses)."""
+    h, w = 60, 80
+    x, y = np.meshgrid(np.arange(w) / w, np.arange(h) / w)
+    labels = np.zeros((h, w), np.int32)
+    labels[1:-1, 1:-1] = 1
+    inner = np.zeros((h, w), bool)
+    inner[4:-4, 4:-4] = True
+    return 1.0 / (0.002 * x + 0.001 * y + 0.001), 1.0 / (0.001 * x + 0.003 * y + 0.0012), labels, inner
+
+
+def _guessed_support(truth: np.ndarray, inside: np.ndarray, labels: np.ndarray, inner: np.ndarray
+                     ) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """(support, target, depth) of ``_floor``'s region: the border band confirmed on the truth, 3 of 4
+    inner pixels confirmed at ``inside``, the rest unconfirmed (target) with a wrong network depth."""
+    support = truth.astype(np.float32).copy()
+    support[inner] = inside[inner]
+    support[~inner & (labels > 0)] = 0
+    support[::2, ::2][inner[::2, ::2]] = 0
+    target = (labels > 0) & (support == 0)
+    return support, target, np.where(support > 0, support, truth * 0.5).astype(np.float32)
+
+
 def test_band_checked_takes_the_edge_band_s_plane_only_where_the_region_s_own_support_holds_it():
     """Textured regions, their edge band on the true plane. A floor whose confirmed pixels inside are
     30 % on the truth, 45 % on a consistent wrong plane, the rest scattered: 'all' takes the wrong
     plane, 'band' and 'band_checked' the truth. A region whose confirmed pixels inside all lie off the
     band's plane (a curved surface seen as another plane): 'band' still takes the band's plane,
     'band_checked' refuses it (it explains under ``min_inliers`` of the region) and takes the inside's."""
-    h, w = 60, 80
-    x, y = np.meshgrid(np.arange(w) / w, np.arange(h) / w)
-    truth = 1.0 / (0.002 * x + 0.001 * y + 0.001)
-    other = 1.0 / (0.001 * x + 0.003 * y + 0.0012)
+    truth, other, labels, inner = _floor()
     rng = np.random.default_rng(4)
-    labels = np.zeros((h, w), np.int32)
-    labels[1:-1, 1:-1] = 1
-    inner = np.zeros((h, w), bool)
-    inner[4:-4, 4:-4] = True
+    h, w = labels.shape
     grey = 128 + rng.normal(0, 3, (h, w))
     draw = rng.random((h, w))
     floor = np.where(draw < 0.3, truth, np.where(draw < 0.75, other, truth * rng.uniform(0.6, 1.4, (h, w))))
     for inside, want in ((floor, {"all": other, "band": truth, "band_checked": truth}),
                          (other, {"all": other, "band": truth, "band_checked": other})):
-        support = truth.astype(np.float32).copy()
-        support[inner] = inside[inner]
-        support[~inner & (labels > 0)] = 0
-        support[::2, ::2][inner[::2, ::2]] = 0
-        target = (labels > 0) & (support == 0)
-        depth = np.where(support > 0, support, truth * 0.5).astype(np.float32)
+        support, target, depth = _guessed_support(truth, inside, labels, inner)
         for rule, plane in want.items():
             conf = PlanesConfig(skip_top=False, min_spread=0.1, textured_support=rule, band_std=np.inf)
             rng0 = np.random.default_rng(0)
@@ -109,26 +122,15 @@ def test_a_surface_as_noisy_as_hard_s_is_blank_and_takes_its_edge_band_s_plane()
     wrong plane, 10 % on the truth), the edge band is on the truth. At the default ``blank_std`` the
     region is blank: its plane comes from the band and replaces the guesses inside; at 0.35 it was
     faint, the band's plane explained too few of its pixels, and the guesses' plane was taken."""
-    h, w = 60, 80
-    x, y = np.meshgrid(np.arange(w) / w, np.arange(h) / w)
-    truth = 1.0 / (0.002 * x + 0.001 * y + 0.001)
-    other = 1.0 / (0.001 * x + 0.003 * y + 0.0012)
+    truth, other, labels, inner = _floor()
     rng = np.random.default_rng(5)
-    labels = np.zeros((h, w), np.int32)
-    labels[1:-1, 1:-1] = 1
-    inner = np.zeros((h, w), bool)
-    inner[4:-4, 4:-4] = True
+    h, w = labels.shape
     grey = cv2.GaussianBlur((200 + rng.normal(0, 2.1, (h, w))).astype(np.float32), (0, 0), 1.0)
     spread = planes.region_spread(grey, labels)[1]
     assert 0.45 < spread < 0.5 < PlanesConfig().blank_std  # hard's surfaces: 0.46–0.51
     draw = rng.random((h, w))
     guesses = np.where(draw < 0.1, truth, np.where(draw < 0.7, other, truth * rng.uniform(0.6, 1.4, (h, w))))
-    support = truth.astype(np.float32).copy()
-    support[inner] = guesses[inner]
-    support[~inner & (labels > 0)] = 0
-    support[::2, ::2][inner[::2, ::2]] = 0
-    target = (labels > 0) & (support == 0)
-    depth = np.where(support > 0, support, truth * 0.5).astype(np.float32)
+    support, target, depth = _guessed_support(truth, guesses, labels, inner)
     wrong_inside = inner & (support > 0) & (np.abs(support / truth - 1) > 0.01)
     for blank_std, plane in ((PlanesConfig().blank_std, truth), (0.35, other)):
         conf = PlanesConfig(skip_top=False, min_spread=0.1, blank_std=blank_std)
