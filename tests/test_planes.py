@@ -233,7 +233,6 @@ def blank_scene(tmp_path_factory):
     views.main(ViewsConfig(), ws.root)
     scene = Scene.from_json(ws.scene_json)
     rng = np.random.default_rng(4)
-    import cv2
 
     for v in scene.views:
         gt = read_pfm(src / "gt_depth" / f"{v.stem}.pfm")
@@ -249,7 +248,6 @@ def blank_scene(tmp_path_factory):
 
 
 def _weak_within_1pc(ws, src, scene) -> float:
-    import cv2
 
     good = total = 0
     for v in scene.views:
