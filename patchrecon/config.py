@@ -573,8 +573,7 @@ class PlanesConfig:
     """The inliers' spread (standard deviation along their minor axis) relative to the region's: a
     plane is not extrapolated from one corner or one edge of its region."""
     skip_top: bool = True
-    """Regions that reach the photo's top row get no plane (the blank ones inside their support's
-    hull, ``top_hull``): outdoors that is the sky, to which the
+    """Regions that reach the photo's top row get no plane: outdoors that is the sky, to which the
     network gives far depths consistent enough across views for fusion to confirm a plane (Sceaux's
     blue sky took one). Measured again with the edge-band support on every region (seed 951): off,
     facade_weak's F@2 0.351 → 0.324 (its wall and sky are one region and the wall's plane covers the
@@ -585,21 +584,6 @@ class PlanesConfig:
     −0.012); with a per-pixel sky test (9×9-px grey differences at infinity against the plane, as
     ``sky_ratio`` / ``sky_margin``) keeping the plane off the sky, facade_weak F@2 0.282, rich 0.682
     (0.690 on)."""
-    top_hull: float = 0.6
-    """With ``skip_top``: a blank region that reaches the top row takes its plane after all, but only
-    inside the convex hull of its confirmed pixels that lie on the plane, and only when that hull
-    holds at least this share of it (``planes.top_part``; its confirmed depths stay; 0 or more than
-    1: never). facade_weak's white wall and white sky are one region in most views (29–40 % of its
-    GT pixels, 0.26–0.30 of them within 1 %): the hull of the wall's confirmed edges holds 0.59–0.87
-    of it (2–16 % of the hull is sky); Sceaux's sky regions, above their skylines, hold 0.17–0.53.
-    Measured on the shipped network's maps (planes and fusion rerun), 0 → 0.6: held-out facade_weak
-    seeds 995–1002 depth within 1 % 0.5621 → 0.6500 (8 of 8), weak 0.4868 → 0.5925, F@2 0.3168 →
-    0.3270 (6 of 8; precision 0.401 → 0.384, recall 0.262 → 0.285); the selection seeds 931, 991–993
-    within 1 % +0.082 … +0.115, F@2 −0.0068, +0.0148, +0.0209, +0.0074. Replacing the confirmed
-    guesses inside as well (as a blank region below the top row does; measured with every hull
-    taken) gained less F@2 (991–993: +0.0023, +0.0126, +0.0009). Every other preset on 931, 991,
-    995 and 996 scores the same, point counts included; templeSR's, dinoSR's and Sceaux's clouds
-    are the same bit for bit."""
     band_std: float = 0.6
     """The regions that are not blank but whose spread (``blank_std``'s measure) is below this take
     their plane by ``textured_support``; the others from all their confirmed pixels. 0.6: above

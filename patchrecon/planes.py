@@ -16,11 +16,9 @@ white floor, a wall, plaster): fusion keeps little of it. Per view, after every 
    plane: 1/d = a·x + b·y + c); accepted when it explains ``min_inliers`` of the support, spread over
    the region (``min_spread``), and the region does not reach the photo's top row (``skip_top``: the
    sky, whose far guesses the network makes consistently); the region's unconfirmed pixels take its
-   depth (within the view's range). A blank region that reaches the top row (a white wall merged
-   with a white sky) takes its plane inside the hull of the plane's confirmed pixels when that hull
-   holds ``top_hull`` of it (a sky lies above its skyline's support), its confirmed pixels kept. A
-   faint region (spread between ``blank_std`` and ``band_std``) takes its edge band's plane first
-   where that plane also explains its other confirmed pixels (``textured_support``);
+   depth (within the view's range). A faint region (spread between ``blank_std`` and ``band_std``)
+   takes its edge band's plane first where that plane also explains its other confirmed pixels
+   (``textured_support``);
 4. **vote** (``depth.planes.vote``, ``patchrecon.plane_vote``) — once every view has its planes, a
    blank region takes another view's plane of the same surface where that one agrees with the other
    views' maps and its own does not (RANSAC in one view can take a wrong plane, or none);
@@ -277,8 +275,7 @@ def region_planes(support: np.ndarray, labels: np.ndarray, conf: PlanesConfig, r
             continue
         sup = (near == r) & (support > 0)
         region = labels == r
-        top = conf.skip_top and region[0].any()
-        if top and not (conf.top_hull and blank[r]):
+        if conf.skip_top and region[0].any():
             continue
         rule = conf.textured_support if faint[r] else "all"
         for s, checked in support_tries(sup, reach, bool(blank[r]), rule):
@@ -287,8 +284,6 @@ def region_planes(support: np.ndarray, labels: np.ndarray, conf: PlanesConfig, r
                 continue
             if checked and explained(plane, x, y, sup, support, conf) < conf.min_inliers:
                 continue  # the band's plane does not hold for the other confirmed pixels
-            if top and top_part(plane, region, sup, support, conf) is None:
-                break  # its plane's support encloses too little of it: a sky above its skyline
             out[int(r)] = plane
             break
     return out
@@ -343,30 +338,6 @@ def accepted_plane(x: np.ndarray, y: np.ndarray, sup: np.ndarray, support: np.nd
     return plane
 
 
-def support_hull(plane: np.ndarray, sup: np.ndarray, support: np.ndarray, conf: PlanesConfig
-                 ) -> np.ndarray:
-    """(H, W) bool: the convex hull of the confirmed pixels ``sup`` (H, W) bool whose depth ``support``
-    (H, W) lies within ``tolerance`` of ``plane`` (all False for fewer than 3)."""
-    rows, cols = np.nonzero(sup)
-    w = sup.shape[1]
-    q = plane[0] * cols / w + plane[1] * rows / w + plane[2]
-    on = np.abs(q * support[rows, cols] - 1) < conf.tolerance
-    hull = np.zeros(sup.shape, np.uint8)
-    if on.sum() >= 3:
-        cv2.fillConvexPoly(hull, cv2.convexHull(np.stack([cols[on], rows[on]], 1).astype(np.int32)), 1)
-    return hull.astype(bool)
-
-
-def top_part(plane: np.ndarray, region: np.ndarray, sup: np.ndarray, support: np.ndarray,
-             conf: PlanesConfig) -> np.ndarray | None:
-    """(H, W) bool: the part of a blank ``region`` that reaches the photo's top row which takes its
-    ``plane`` — inside the hull of the plane's confirmed pixels ``sup`` (``support_hull``) — or None
-    when that is less than ``top_hull`` of it: a wall that merges with a white sky is enclosed by its
-    edges, a sky lies above its skyline (``PlanesConfig.top_hull``)."""
-    part = region & support_hull(plane, sup, support, conf)
-    return part if part.sum() >= conf.top_hull * region.sum() else None
-
-
 def fill_region(out: np.ndarray, filled: np.ndarray, plane: np.ndarray, region: np.ndarray,
                 support: np.ndarray, deep: np.ndarray | None, conf: PlanesConfig,
                 bounds: tuple[float, float]) -> None:
@@ -394,15 +365,8 @@ def fill_planes(out: np.ndarray, filled: np.ndarray, planes: dict[int, np.ndarra
     """``fill_region`` for every region → plane of ``planes``, in place (``blank``, ``reach``:
     ``region_masks``)."""
     deep = (support > 0) & ~reach
-    near = grown(labels) if conf.skip_top else None
     for r, plane in planes.items():
-        region = labels == r
-        if near is not None and region[0].any():  # only inside its hull; its confirmed depths stay
-            part = top_part(plane, region, (near == r) & (support > 0), support, conf)
-            if part is not None:
-                fill_region(out, filled, plane, part, support, None, conf, bounds)
-            continue
-        fill_region(out, filled, plane, region, support, deep if blank[r] else None, conf, bounds)
+        fill_region(out, filled, plane, labels == r, support, deep if blank[r] else None, conf, bounds)
 
 
 def region_masks(labels: np.ndarray, conf: PlanesConfig, grey: np.ndarray | None

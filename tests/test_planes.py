@@ -167,41 +167,10 @@ def test_plane_fill_completes_a_region_from_its_edge_support():
     out, filled = planes.plane_fill(noisy, support, labels, conf, np.random.default_rng(0), (1.0, 1e4))
     assert filled.sum() == h * w - 10 * w
     assert np.abs(out[filled] / truth[filled] - 1).max() < 1e-3
-    # with top_hull 0 a region touching the top row is left alone (the sky)
-    conf = PlanesConfig(min_spread=0.1, support_reach=-1, top_hull=0)
-    out2, filled2 = planes.plane_fill(noisy, support, labels, conf, np.random.default_rng(0), (1.0, 1e4))
+    # a region touching the top row is left alone (the sky)
+    out2, filled2 = planes.plane_fill(noisy, support, labels, PlanesConfig(), np.random.default_rng(0),
+                                      (1.0, 1e4))
     assert not filled2.any() and np.array_equal(out2, noisy)
-
-
-def test_a_blank_region_reaching_the_top_row_takes_its_plane_only_inside_its_support_s_hull():
-    """A white wall merged with a white sky into one region that reaches the top row: its edges are
-    confirmed on the wall's plane up to row 15, where the wall ends. It takes the plane below row 15
-    (the hull of those edges, 75 % of the region), not above, and a consistent guess confirmed inside
-    keeps its depth. A sky above a low skyline (edges confirmed up from row 42 only: a hull of 30 %)
-    takes nothing, and neither does the wall with ``top_hull`` 0 (the old rule)."""
-    truth, _, _, _ = _floor()
-    h, w = truth.shape
-    labels = np.zeros((h, w), np.int32)
-    labels[:-1, 1:-1] = 1  # reaches the top row; its band: the side columns and the bottom row
-    noisy = (truth * np.random.default_rng(6).uniform(0.8, 1.2, (h, w))).astype(np.float32)
-    for top_row, share in ((15, 0.75), (42, 0.3)):
-        support = np.zeros((h, w), np.float32)
-        support[top_row:, [0, -1]] = truth[top_row:, [0, -1]]
-        support[-1] = truth[-1]
-        support[30, 40] = noisy[30, 40] = truth[30, 40] * 1.05  # a guess fusion confirmed inside
-        region = labels == 1
-        hull = planes.support_hull(np.array([0.002, 0.001, 0.001]), support > 0, support, PlanesConfig())
-        assert abs((hull & region).sum() / region.sum() - share) < 0.03
-        for top_hull in (PlanesConfig().top_hull, 0):
-            conf = PlanesConfig(min_spread=0.1, top_hull=top_hull)
-            out, filled = planes.plane_fill(noisy, support, labels, conf, np.random.default_rng(0),
-                                            (1.0, 1e4))
-            if top_row == 42 or top_hull == 0:
-                assert not filled.any() and np.array_equal(out, noisy), (top_row, top_hull)
-                continue
-            assert filled[top_row:-1, 1:-1].mean() > 0.99 and not filled[:top_row].any()
-            assert np.abs(out[filled] / truth[filled] - 1).max() < 1e-3
-            assert out[30, 40] == support[30, 40] and not filled[30, 40]  # confirmed: kept
 
 
 def test_plane_support_is_the_edge_band_not_the_guesses_deep_inside():
