@@ -583,7 +583,15 @@ class PlanesConfig:
     and it covers the sky), and the backdrops of the other presets take planes (F@2 −0.005 …
     −0.012); with a per-pixel sky test (9×9-px grey differences at infinity against the plane, as
     ``sky_ratio`` / ``sky_margin``) keeping the plane off the sky, facade_weak F@2 0.282, rich 0.682
-    (0.690 on)."""
+    (0.690 on). Stop 44 gave a blank region that reaches the top row its plane inside the convex hull
+    of the plane's confirmed pixels, where that hull held 0.6 of it. facade_weak's wall and sky hold
+    0.59–0.87; Sceaux's skies lie above their skylines and hold 0.17–0.53. On held-out facade_weak,
+    8 views (995–1002), depth within 1 % went 0.562 → 0.650 and F@2 0.317 → 0.327. At 30 views
+    640×480 (998) F@2 fell 0.6229 → 0.5701: the region is wall, ground and sky in one, and one plane
+    does not fit it. With the fill kept to the pixels whose depth lay within 2 % of the plane, that
+    scene gave 0.6233. On fresh seeds 1003–1010, within 1 % rose +0.0096 ± 0.0036 (7 of 8) and F@2
+    +0.0018 ± 0.0036, within its error (1007: −0.021); 1003 at 30 views 640×480 gave 0.5917 → 0.5938.
+    Not kept: the region needs a plane for each of its surfaces."""
     band_std: float = 0.6
     """The regions that are not blank but whose spread (``blank_std``'s measure) is below this take
     their plane by ``textured_support``; the others from all their confirmed pixels. 0.6: above
