@@ -405,9 +405,12 @@ def test_corrupt_images_are_skipped_and_too_few_is_an_error(tmp_path, capsys):
     cv2.imwrite(str(imgs / "cut.jpg"), (rng.random((64, 64)) * 255).astype(np.uint8))
     data = (imgs / "cut.jpg").read_bytes()
     (imgs / "cut.jpg").write_bytes(data[:int(0.7 * len(data))])
+    data = (imgs / "ok0.png").read_bytes()
+    (imgs / "cut.png").write_bytes(data[:int(0.7 * len(data))])  # libpng would decode its first rows
     photos = sfm.collect_photos(imgs, min_images=1)
     assert photos.names == ["ok0.png", "ok1.png"]
-    assert photos.skipped == {"broken.jpg": "unreadable", "cut.jpg": "truncated JPEG"}
+    assert photos.skipped == {"broken.jpg": "unreadable", "cut.jpg": "truncated JPEG",
+                              "cut.png": "truncated PNG"}
     err = _cli_error(capsys, ["sfm", str(imgs), str(tmp_path / "o")])
     assert "2 usable image(s)" in err and "at least 3" in err
 

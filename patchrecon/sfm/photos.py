@@ -91,6 +91,8 @@ def probe_image(path: Path) -> tuple[tuple[int, int] | None, str]:
         return None, f"{claimed[0]}x{claimed[1]} pixels claimed: more than {MAX_PIXELS}"
     if claimed is not None and 0 in claimed:
         return None, "zero-size image"
+    if path.suffix.lower() == ".png" and not _png_complete(path):  # (before libpng reports it on stderr)
+        return None, "truncated PNG"
     try:
         bitmap = pycolmap.Bitmap.read(path, False)
     except Exception as e:  # noqa: BLE001 - any reader failure means unreadable
@@ -100,6 +102,24 @@ def probe_image(path: Path) -> tuple[tuple[int, int] | None, str]:
     if path.suffix.lower() in (".jpg", ".jpeg") and not _jpeg_complete(path):
         return None, "truncated JPEG"
     return (int(bitmap.width), int(bitmap.height)), ""
+
+
+PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
+
+
+def _png_complete(path: Path) -> bool:
+    """False when the PNG's chunks (length, type, data, CRC each) run out before its IEND chunk: a
+    cut-off file, which libpng decodes in part (the rows it has, the rest blank). Files without the
+    PNG signature: True (the decoder decides)."""
+    data = Path(path).read_bytes()
+    if not data.startswith(PNG_SIGNATURE):
+        return True
+    pos = len(PNG_SIGNATURE)
+    while pos + 8 <= len(data):
+        if data[pos + 4:pos + 8] == b"IEND":
+            return True
+        pos += 12 + int.from_bytes(data[pos:pos + 4], "big")
+    return False
 
 
 def _jpeg_complete(path: Path) -> bool:
