@@ -137,12 +137,15 @@ def _json_default(o: Any) -> Any:
 
 @dataclass(frozen=True)
 class Workspace:
-    """Paths of one output folder. Creating the object touches nothing on disk."""
+    """Paths of one output folder. Creating the object touches nothing on disk; a ``root`` that is
+    a file is a PatchreconError."""
 
     root: Path
 
     def __post_init__(self) -> None:
         object.__setattr__(self, "root", Path(self.root))
+        if self.root.exists() and not self.root.is_dir():
+            raise PatchreconError(f"{self.root} is a file, not a folder: give the output another path")
 
     images = property(lambda self: self.root / "images")
     sparse = property(lambda self: self.root / "sparse")

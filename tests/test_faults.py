@@ -175,6 +175,17 @@ def test_second_holder_of_a_folder_stops_with_the_owners_pid(tmp_path: Path, cap
     assert not (out / ".lock").exists()
 
 
+def test_an_output_path_that_is_a_file_is_one_line_and_the_file_stays(tmp_path: Path, capsys) -> None:
+    images = make_plane_scene(tmp_path / "scene", n_views=3) / "images"
+    out = tmp_path / "notes.txt"
+    out.write_text("the user's own file")
+    for args in (["run", str(images), str(out)], ["sfm", str(images), str(out)], ["fuse", str(out)]):
+        assert main(args) == 1, args
+        err = capsys.readouterr().err.strip().splitlines()
+        assert err == [f"error: {out} is a file, not a folder: give the output another path"], args
+    assert out.read_text() == "the user's own file"
+
+
 def test_stale_lock_of_a_dead_process_is_taken_over(tmp_path: Path, caplog) -> None:
     dead = subprocess.Popen(["true"])
     dead.wait()
