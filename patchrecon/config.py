@@ -9,6 +9,7 @@ from __future__ import annotations
 
 import dataclasses
 import re
+from collections.abc import Callable
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
@@ -970,6 +971,18 @@ def _dataclass_of(ftype: Any) -> type | None:
     return obj if dataclasses.is_dataclass(obj) else None
 
 
+BOUNDS: dict[str, tuple[Callable[[float], bool], str]] = {
+    "FusionConfig.max_depth_error": (lambda x: x > 0, "above 0"),
+    "FusionConfig.max_reproj_error": (lambda x: x > 0, "above 0"),
+    "FusionConfig.conf_threshold": (lambda x: 0 <= x <= 1, "between 0 and 1"),
+    "FusionConfig.num_sources": (lambda x: x >= 1, "at least 1"),
+    "FusionConfig.min_consistent_views": (lambda x: x >= 0, "at least 0"),
+    "DepthConfig.num_views": (lambda x: x >= 2, "at least 2 (the reference and a source)"),
+    "DepthConfig.max_image_size": (lambda x: x >= 0, "at least 0"),
+}
+"""'Config.key' → (test, what it asks) of the values a config file or --set may give: outside them
+fusion keeps no point, or the depth stage has no source, and nothing says why."""
+
 _SCALARS = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
 _NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")
 
@@ -991,7 +1004,10 @@ def _coerce(v: Any, f: dataclasses.Field, owner: str = "") -> Any:
     if ftype in _SCALARS:
         if not _fits(v, ftype):
             raise PatchreconError(f"config key '{f.name}' of {owner} must be {ftype}, got {_show(v)}")
-        return float(v) if ftype == "float" else v
+        v = float(v) if ftype == "float" else v
+        test, asked = BOUNDS.get(f"{owner}.{f.name}", (None, ""))
+        if test is not None and not test(v):
+            raise PatchreconError(f"config key '{f.name}' of {owner} must be {asked}, got {_show(v)}")
     return v
 
 

@@ -245,6 +245,8 @@ ERRORS = {
     "missing photos": (lambda t: ["run", str(t / "nope"), str(t / "out")], "does not exist"),
     "bad --set key": (lambda t: ["views", str(t), "--set", "fusion.nope=1"], "unknown config key"),
     "bad --set value": (lambda t: ["fuse", str(t), "--set", "fusion.conf_threshold=high"], "must be float"),
+    "--set value out of range": (lambda t: ["fuse", str(t), "--set", "fusion.max_depth_error=-1"],
+                                 "must be above 0"),
     "bad preset": (lambda t: ["fuse", str(t), "--preset", "turbo"], "unknown preset"),
     "broken yaml": (lambda t: ["fuse", str(t), "--config", str(_write(t / "c.yaml", "fusion: [1,\n"))],
                     "cannot read config"),
