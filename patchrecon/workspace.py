@@ -145,7 +145,7 @@ class Workspace:
     def __post_init__(self) -> None:
         object.__setattr__(self, "root", Path(self.root))
         if self.root.exists() and not self.root.is_dir():
-            raise PatchreconError(f"{self.root} is a file, not a folder: give the output another path")
+            raise PatchreconError(f"{self.root} is a file, not a workspace folder")
 
     images = property(lambda self: self.root / "images")
     sparse = property(lambda self: self.root / "sparse")

@@ -182,7 +182,7 @@ def test_an_output_path_that_is_a_file_is_one_line_and_the_file_stays(tmp_path: 
     for args in (["run", str(images), str(out)], ["sfm", str(images), str(out)], ["fuse", str(out)]):
         assert main(args) == 1, args
         err = capsys.readouterr().err.strip().splitlines()
-        assert err == [f"error: {out} is a file, not a folder: give the output another path"], args
+        assert err == [f"error: {out} is a file, not a workspace folder"], args
     assert out.read_text() == "the user's own file"
 
 
