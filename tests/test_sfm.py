@@ -393,6 +393,11 @@ def test_missing_and_empty_folders(tmp_path, capsys):
     (tmp_path / "docs").mkdir()
     (tmp_path / "docs" / "K.txt").write_text("1 0 0")
     assert "no images" in _cli_error(capsys, ["sfm", str(tmp_path / "docs"), str(tmp_path / "o")])
+    (tmp_path / "docs" / "day 1").mkdir()
+    for i in range(3):
+        cv2.imwrite(str(tmp_path / "docs" / "day 1" / f"{i}.png"), np.zeros((8, 8), np.uint8))
+    err = _cli_error(capsys, ["sfm", str(tmp_path / "docs"), str(tmp_path / "o")])
+    assert "no images" in err and "its subfolders hold images: day 1 (3). Pass one of them" in err, err
 
 
 def test_corrupt_images_are_skipped_and_too_few_is_an_error(tmp_path, capsys):

@@ -51,7 +51,7 @@ def collect_photos(folder: Path, min_images: int = MIN_IMAGES) -> PhotoSet:
         raise PatchreconError(f"image folder {folder} does not exist")
     paths = list_images(folder)
     if not paths and not broken_links(folder):
-        raise PatchreconError(f"no images (.jpg, .png, .tif, ...) in {folder}")
+        raise PatchreconError(f"no images (.jpg, .png, .tif, ...) in {folder}{_subfolder_hint(folder)}")
     sizes, skipped = {}, {}
     for p in broken_links(folder):
         skipped[p.name] = "broken symbolic link"
@@ -67,6 +67,21 @@ def collect_photos(folder: Path, min_images: int = MIN_IMAGES) -> PhotoSet:
     if len(sizes) < min_images:
         raise PatchreconError(f"{len(sizes)} usable image(s) in {folder}: SfM needs at least {min_images}")
     return PhotoSet(root=folder, names=sorted(sizes), sizes=sizes, skipped=skipped)
+
+
+def _subfolder_hint(folder: Path) -> str:
+    """'; its subfolder a holds 5 images: pass it …' for the subfolders of ``folder`` that hold images
+    (photos are not searched below the folder given), '' when none does."""
+    try:
+        held = {d.name: len(list_images(d)) for d in sorted(folder.iterdir()) if d.is_dir()}
+    except OSError:  # (a subfolder we may not list: no hint)
+        return ""
+    held = {name: n for name, n in held.items() if n}
+    if not held:
+        return ""
+    named = ", ".join(f"{name} ({n})" for name, n in list(held.items())[:3])
+    named += ", ..." if len(held) > 3 else ""
+    return f"; its subfolders hold images: {named}. Pass one of them (subfolders are not searched)"
 
 
 MAX_PIXELS = 1 << 28
