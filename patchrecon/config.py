@@ -980,8 +980,9 @@ BOUNDS: dict[str, tuple[Callable[[float], bool], str]] = {
     "DepthConfig.num_views": (lambda x: x >= 2, "at least 2 (the reference and a source)"),
     "DepthConfig.max_image_size": (lambda x: x >= 0, "at least 0"),
 }
-"""'Config.key' → (test, what it asks) of the values a config file or --set may give: outside them
-fusion keeps no point, or the depth stage has no source, and nothing says why."""
+"""'Config.key' → (test, what it asks) of the values a config file, --set or ``replace_path`` may
+give (``_coerce`` checks them): outside them fusion keeps no point, or the depth stage has no
+source, and nothing says why."""
 
 _SCALARS = {"int": (int,), "float": (int, float), "bool": (bool,), "str": (str,)}
 _NUMBER = re.compile(r"[-+]?(\d+\.?\d*|\.\d+)([eE][-+]?\d+)?")

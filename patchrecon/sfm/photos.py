@@ -70,8 +70,9 @@ def collect_photos(folder: Path, min_images: int = MIN_IMAGES) -> PhotoSet:
 
 
 def _subfolder_hint(folder: Path) -> str:
-    """'; its subfolder a holds 5 images: pass it …' for the subfolders of ``folder`` that hold images
-    (photos are not searched below the folder given), '' when none does."""
+    """'; its subfolders hold images: a (5), b (2). Pass one of them …' for the subfolders of
+    ``folder`` that hold images (at most 3 named; photos are not searched below the folder given),
+    '' when none does."""
     try:
         held = {d.name: len(list_images(d)) for d in sorted(folder.iterdir()) if d.is_dir()}
     except OSError:  # (a subfolder we may not list: no hint)
@@ -125,15 +126,18 @@ PNG_SIGNATURE = b"\x89PNG\r\n\x1a\n"
 def _png_complete(path: Path) -> bool:
     """False when the PNG's chunks (length, type, data, CRC each) run out before its IEND chunk: a
     cut-off file, which libpng decodes in part (the rows it has, the rest blank). Files without the
-    PNG signature: True (the decoder decides)."""
-    data = Path(path).read_bytes()
-    if not data.startswith(PNG_SIGNATURE):
-        return True
-    pos = len(PNG_SIGNATURE)
-    while pos + 8 <= len(data):
-        if data[pos + 4:pos + 8] == b"IEND":
+    PNG signature: True (the decoder decides). Reads only the chunks' 8-byte headers."""
+    size = Path(path).stat().st_size
+    with open(path, "rb") as f:
+        if f.read(len(PNG_SIGNATURE)) != PNG_SIGNATURE:
             return True
-        pos += 12 + int.from_bytes(data[pos:pos + 4], "big")
+        pos = len(PNG_SIGNATURE)
+        while pos + 8 <= size:
+            f.seek(pos)
+            head = f.read(8)
+            if head[4:] == b"IEND":
+                return True
+            pos += 12 + int.from_bytes(head[:4], "big")
     return False
 
 
