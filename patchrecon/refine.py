@@ -8,7 +8,8 @@ its own depth; the mean of the two best sources, so one occluded source does not
 ``rounds`` rounds:
 
 - **propagation**: every pixel tries the depths of its neighbours ``propagate`` pixels away (left,
-  right, up, down) and keeps the one that scores best, which mends a wrong patch from a right one
+  right, up, down; on maps wider than ``propagate_width`` the offsets grow with the width) and keeps
+  the one that scores best, which mends a wrong patch from a right one
   next to it (the network's errors beyond the search's reach);
 - **search**: the depths d·(1 + k·step), k = −steps … steps; the best k refined by a parabola
   through its neighbours.
@@ -147,7 +148,7 @@ def propagate(scorer: Scorer, d: np.ndarray, conf: RefineConfig) -> np.ndarray:
     best = start.copy()
     best_c = scorer.cost(scorer.at_support(d))
     start_c = best_c.copy()
-    for off in conf.propagate:
+    for off in offsets(conf, d.shape[1]):
         for dx, dy in ((off, 0), (-off, 0), (0, off), (0, -off)):
             cand = _shifted(d, dx, dy)
             c = scorer.cost(scorer.at_support(cand))
@@ -156,6 +157,18 @@ def propagate(scorer: Scorer, d: np.ndarray, conf: RefineConfig) -> np.ndarray:
             best[better], best_c[better] = here[better], c[better]
     use = (start_c - best_c > conf.min_gain) & (best_c < conf.max_cost)
     return _put(d, scorer, np.where(use, best, start))
+
+
+def offsets(conf: RefineConfig, width: int) -> list[int]:
+    """The propagation offsets (pixels) on a map ``width`` px wide: ``conf.propagate``, scaled by
+    width / ``conf.propagate_width`` on wider maps (0: as given).
+
+    Example:
+        >>> [offsets(RefineConfig(propagate=(4, 12), propagate_width=640), w) for w in (320, 640, 2000)]
+        [[4, 12], [4, 12], [12, 38]]
+    """
+    scale = max(1.0, width / conf.propagate_width) if conf.propagate_width > 0 else 1.0
+    return [max(1, int(round(o * scale))) for o in conf.propagate]
 
 
 def _put(d: np.ndarray, scorer: Scorer, values: np.ndarray) -> np.ndarray:

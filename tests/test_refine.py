@@ -54,6 +54,21 @@ def test_propagation_mends_a_block_beyond_the_search_range():
     assert np.median(err(mended)) < 0.002 and (err(mended) < 0.005).mean() > 0.95 and n >= block.sum()
 
 
+def test_offsets_scaled_to_the_map_width_mend_a_wider_block_in_one_round():
+    store, truth = _pair(at_infinity=False, baseline=1.5, period=2.5)  # an 80 px wide map
+    start = truth.copy()
+    start[22:38, 32:48] *= 1.08  # 16 × 16 px, 8 % off: a 4 px offset mends its rim alone in one round
+    centre = np.zeros(truth.shape, bool)
+    centre[26:34, 36:44] = True
+    fixed = np.zeros(truth.shape, bool)
+    conf = RefineConfig(steps=2, rounds=1, propagate=(4,))
+    plain, _, _ = refine_view(store, 0, [1], start, fixed, conf)
+    scaled, _, _ = refine_view(store, 0, [1], start, fixed, dataclasses.replace(conf, propagate_width=20))
+    err = lambda d: np.abs(d[centre] / 5.0 - 1)  # noqa: E731
+    # the offsets are for a 20 px map: 16 px on this one, which reach the block's centre from outside
+    assert np.median(err(plain)) > 0.06
+    assert np.median(err(scaled)) < 0.002 and (err(scaled) < 0.005).mean() > 0.9
+
 
 def test_photometric_confidence_falls_with_the_depth_error():
     store, truth = _pair(at_infinity=False, baseline=1.5, period=2.5)
