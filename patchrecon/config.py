@@ -465,7 +465,8 @@ class RefineConfig:
     peer's SfM model) 3.338M → 3.367M points, its depths within 1 % of the peer's (OpenMVS) nearest
     point 0.774 → 0.791 over all views' pixels that have one (their lower third 0.639 → 0.687), the
     600k-point subsample covering 0.447 → 0.446 of the photos' lower third (the same number of cost
-    evaluations: no extra time);
+    evaluations: no extra time); photo 100_7103 held out (``eval_heldout``) 22.72 → 22.94 dB on the
+    pixels its cloud covers, covering 0.374 → 0.378 of it;
     held-out synthetic at 1280×960 (8 views), F@2 seed 1013 (8 presets) 0.6701 → 0.6726 (6 higher),
     seed 1014 (6 presets, not weak and hard) 0.7256 → 0.7299 (6 higher), depth within 1 % 0.6940 →
     0.6944 and 0.7693 → 0.7689. More rounds instead (``budget`` 6: 4 rounds at 1280×960, 2 on
