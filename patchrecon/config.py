@@ -455,7 +455,8 @@ class RefineConfig:
     templeSR 0.931 → 0.910, dinoSR 0.903 → 0.898 of the SfM points within 1 %)."""
     propagate: tuple[int, ...] = (4, 12)
     """Before the search, every pixel tries the depths of its neighbours this many pixels away
-    (left, right, up, down) and keeps the best that lowers its cost (empty: none)."""
+    (left, right, up, down; on a map ``propagate_width`` wide, more on a wider one) and keeps the
+    best that lowers its cost (empty: none)."""
     propagate_width: int = 640
     """The ``propagate`` offsets are for maps this wide (where they were chosen: templeSR, dinoSR):
     a wider map's scale with its width, so they reach as far across the surface (0: the same pixels
@@ -466,12 +467,11 @@ class RefineConfig:
     point 0.774 → 0.791 over all views' pixels that have one (their lower third 0.639 → 0.687), the
     600k-point subsample covering 0.447 → 0.446 of the photos' lower third (the same number of cost
     evaluations: no extra time); photo 100_7103 held out (``eval_heldout``) 22.72 → 22.94 dB on the
-    pixels its cloud covers, covering 0.374 → 0.378 of it;
-    held-out synthetic at 1280×960 (8 views), F@2 seed 1013 (8 presets) 0.6701 → 0.6726 (6 higher),
-    seed 1014 (6 presets, not weak and hard) 0.7256 → 0.7299 (6 higher), depth within 1 % 0.6940 →
-    0.6944 and 0.7693 → 0.7689. More rounds instead (``budget`` 6: 4 rounds at 1280×960, 2 on
-    Sceaux) raised Sceaux's agreement with the peer to 0.798 but cost seed 1013 F@2 0.6701 → 0.6652
-    and within 1 % 0.6940 → 0.6858."""
+    pixels its cloud covers, covering 0.374 → 0.378 of it; held-out synthetic at 1280×960 (8 views),
+    F@2 seed 1013 (8 presets) 0.6701 → 0.6726 (6 higher), seed 1014 (6 presets, not weak and hard)
+    0.7256 → 0.7299 (6 higher), depth within 1 % 0.6940 → 0.6944 and 0.7693 → 0.7689. More rounds
+    instead (``budget`` 6: 4 rounds at 1280×960, 2 on Sceaux) raised Sceaux's agreement with the
+    peer to 0.798 but cost seed 1013 F@2 0.6701 → 0.6652 and within 1 % 0.6940 → 0.6858."""
     rounds: int = 6
     """Propagation and search, this many times."""
     confidence: bool = False
