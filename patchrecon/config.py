@@ -807,7 +807,14 @@ class FusionConfig:
     """A source does not see a point whose depth there is this share behind the source's own depth."""
     max_reproj_error: float = 1.0
     """Pixels: reference → source → reference reprojection error allowed, at a focal length of one
-    image width (``reproj_focal_scale``)."""
+    image width (``reproj_focal_scale``). Also a pixel on photos wider than 640 px, where it is a
+    smaller angle: the same angle as at 640 px (1.8 px at 1280×960, 3.1 px on Sceaux's 2000 px) was
+    measured and not kept (stop 46, planes, refinement and fusion rerun on the same network maps).
+    Held-out seed 1015 at 1280×960 (8 presets): F@2 lower on 7 of 8 (rich 0.762 → 0.752, facade 0.831
+    → 0.812; precision falls on all, recall flat), depth within 1 % 0.680 → 0.685. Sceaux: 3.37M → 4.76M
+    points, lower-third coverage 0.446 → 0.670 (the peer 0.480), but sky points 1.1 → 2.8 % and, with
+    photo 100_7103 held out, 22.94 → 21.04 dB where the cloud covers it (coverage 0.378 → 0.421; the
+    pixels only the looser cloud covers 16.7 dB, 14.8 on the photo's lower third)."""
     reproj_focal_scale: bool = True
     """Scale the pixel limit by the reference's focal length / image width when above 1 (the same
     angle for every lens; ``fusion.geometry.reproj_limit``). Fusion alone on the same depth maps, no
