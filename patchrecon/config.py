@@ -588,7 +588,13 @@ class PlanesConfig:
     """Share of a region's confirmed pixels the plane must explain."""
     min_spread: float = 0.3
     """The inliers' spread (standard deviation along their minor axis) relative to the region's: a
-    plane is not extrapolated from one corner or one edge of its region."""
+    plane is not extrapolated from one corner or one edge of its region. It lets through a band that
+    holds one edge and an occluder's pixels: on hard (seed 1015, 1280×960) the blank wall's and
+    floor's planes come out 18–26 % near, F@2 0.096. Tried (stop 46), not kept: a plane also had to lie
+    within 10 % of the network's median depth over its region. hard 1015 F@2 0.096 → 0.148 (precision
+    0.11 → 0.48), facade_weak 0.559 → 0.579, but rich, specular, noisy and lighting lost 0.015–0.024
+    (correct planes refused, 250k fewer points on rich); 320×240 (8 presets) seeds 931 / 1016 / 1017
+    −0.0024 / +0.0076 / −0.0027 (hard −0.024 / +0.022 / −0.026); Sceaux lower third 0.446 → 0.441."""
     skip_top: bool = True
     """Regions that reach the photo's top row get no plane: outdoors that is the sky, to which the
     network gives far depths consistent enough across views for fusion to confirm a plane (Sceaux's
