@@ -590,11 +590,11 @@ class PlanesConfig:
     """The inliers' spread (standard deviation along their minor axis) relative to the region's: a
     plane is not extrapolated from one corner or one edge of its region. It lets through a band that
     holds one edge and an occluder's pixels: on hard (seed 1015, 1280×960) the blank wall's and
-    floor's planes come out 18–26 % near, F@2 0.096. Tried (stop 46), not kept: a plane also had to lie
-    within 10 % of the network's median depth over its region. hard 1015 F@2 0.096 → 0.148 (precision
-    0.11 → 0.48), facade_weak 0.559 → 0.579, but rich, specular, noisy and lighting lost 0.015–0.024
-    (correct planes refused, 250k fewer points on rich); 320×240 (8 presets) seeds 931 / 1016 / 1017
-    −0.0024 / +0.0076 / −0.0027 (hard −0.024 / +0.022 / −0.026); Sceaux lower third 0.446 → 0.441."""
+    floor's planes come out 18–26 % near, F@2 0.084. Tried (stop 46), not kept: a plane also had to lie
+    within 10 % of the network's median depth over its region. 1280×960, seed 1015: hard 0.084 → 0.148
+    (precision 0.09 → 0.48), the 7 other presets −0.0014 … +0.0052 (mean F@2 +0.0091); 320×240 (8
+    presets) seeds 931 / 1016 / 1017: −0.0024 / +0.0076 / −0.0027 (hard −0.024 / +0.022 / −0.026);
+    Sceaux's lower-third coverage 0.446 → 0.441."""
     skip_top: bool = True
     """Regions that reach the photo's top row get no plane: outdoors that is the sky, to which the
     network gives far depths consistent enough across views for fusion to confirm a plane (Sceaux's
@@ -816,11 +816,13 @@ class FusionConfig:
     image width (``reproj_focal_scale``). Also a pixel on photos wider than 640 px, where it is a
     smaller angle: the same angle as at 640 px (1.8 px at 1280×960, 3.1 px on Sceaux's 2000 px) was
     measured and not kept (stop 46, planes, refinement and fusion rerun on the same network maps).
-    Held-out seed 1015 at 1280×960 (8 presets): F@2 lower on 7 of 8 (rich 0.762 → 0.752, facade 0.831
-    → 0.812; precision falls on all, recall flat), depth within 1 % 0.680 → 0.685. Sceaux: 3.37M → 4.76M
-    points, lower-third coverage 0.446 → 0.670 (the peer 0.480), but sky points 1.1 → 2.8 % and, with
-    photo 100_7103 held out, 22.94 → 21.04 dB where the cloud covers it (coverage 0.378 → 0.421; the
-    pixels only the looser cloud covers 16.7 dB, 14.8 on the photo's lower third)."""
+    Held-out seed 1015 at 1280×960 (8 presets): F@2 0.6493 → 0.6583 (+0.0090 ± 0.0098, 6 of 8
+    higher: rich 0.742 → 0.752, lighting 0.702 → 0.717, hard 0.084 → 0.151; precision lower on all,
+    rich 0.953 → 0.911, recall higher), but the facades lost: facade 0.833 → 0.812, facade_weak 0.580
+    → 0.558. Sceaux (a facade at short baselines): 3.37M → 4.76M points, lower-third coverage 0.446 →
+    0.670 (the peer 0.480), but sky points 1.1 → 2.8 % and, with photo 100_7103 held out, 22.94 →
+    21.04 dB where the cloud covers it (coverage 0.378 → 0.421; 23.11 → 22.91 on the pixels both
+    clouds cover, 16.7 on those only the looser one covers, 14.8 on the photo's lower third)."""
     reproj_focal_scale: bool = True
     """Scale the pixel limit by the reference's focal length / image width when above 1 (the same
     angle for every lens; ``fusion.geometry.reproj_limit``). Fusion alone on the same depth maps, no
