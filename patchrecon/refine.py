@@ -9,8 +9,8 @@ its own depth; the mean of the two best sources, so one occluded source does not
 
 - **propagation**: every pixel tries the depths of its neighbours ``propagate`` pixels away (left,
   right, up, down; on maps wider than ``propagate_width`` the offsets grow with the width) and keeps
-  the one that scores best, which mends a wrong patch from a right one
-  next to it (the network's errors beyond the search's reach);
+  the one that scores best, which mends a wrong patch from a right one next to it (the network's
+  errors beyond the search's reach);
 - **search**: the depths d·(1 + k·step), k = −steps … steps; the best k refined by a parabola
   through its neighbours.
 
